@@ -1,0 +1,33 @@
+"""hevjax: energy management of charge-sustaining parallel hybrids, at array speed.
+
+The public API is re-exported here from private modules.
+"""
+
+from ._config import VehicleSpec, default_config_path, load_config
+from ._control import AbstractController, Thermal
+from ._cycles import Cycle, CycleBatch, batch_cycles, load_cycle, load_cycle_csv, load_cycles, shipped_cycles
+from ._params import Battery, Chassis, Engine, Motor, Transmission, VehicleParams, load_vehicle, params_from_spec
+from ._powertrain import (
+    Control,
+    Demand,
+    PowertrainState,
+    Status,
+    StepResult,
+    battery_current,
+    cycle_demand,
+    engine_candidates,
+    engine_fuel_rate,
+    engine_max_torque,
+    engine_torque_for_demand,
+    evaluate_candidates,
+    motor_electric_power,
+    motor_torque_limits,
+    open_circuit_voltage,
+    shift_gears,
+    step,
+    traction_force,
+    wheel_demand,
+)
+from ._simulate import Solution, Summary, fuel_l_per_100km, simulate
+
+__version__ = "0.1.0"

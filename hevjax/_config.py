@@ -1,0 +1,405 @@
+"""Vehicle configuration: read a YAML file (or dict), validate it, convert to SI.
+
+The YAML keys carry their units (``mass_kg``, ``max_power_kw``, ``max_speed_rpm``
+...); the dataclasses below hold SI values only (kg, m, s, rad/s, N m, W, J/kg,
+kg/m^3, C).  Conversion happens once, here.  Validation is table-driven: one
+schema per section (:data:`_SCHEMA`), one generic field checker, then a few
+cross-field checks.  Every problem is a ``ValueError`` naming the dotted key,
+the offending value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import pathlib
+from typing import Any, Mapping
+
+import yaml
+
+from ._data import data_path, resolve_map
+
+__all__ = [
+    "ChassisSpec",
+    "EnvironmentSpec",
+    "FuelSpec",
+    "TransmissionSpec",
+    "EngineSpec",
+    "MotorSpec",
+    "BatterySpec",
+    "SimulationSpec",
+    "VehicleSpec",
+    "default_config_path",
+    "load_config",
+]
+
+_RPM = math.pi / 30.0  # rpm -> rad/s
+
+
+@dataclasses.dataclass(frozen=True)
+class ChassisSpec:
+    """Chassis. mass [kg], wheel_radius [m], wheel_inertia [kg m^2] (each of 4
+    wheels), drag_area [m^2] (A_f c_d), rolling_coefficient [-],
+    rolling_coefficient_speed [s/m], brake_torque_limit [N m] (<= 0, at the wheels)."""
+
+    mass: float
+    wheel_radius: float
+    wheel_inertia: float
+    drag_area: float
+    rolling_coefficient: float
+    rolling_coefficient_speed: float
+    brake_torque_limit: float
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvironmentSpec:
+    """Environment. air_density [kg/m^3], gravity [m/s^2]."""
+
+    air_density: float
+    gravity: float
+
+
+@dataclasses.dataclass(frozen=True)
+class FuelSpec:
+    """Fuel. density [kg/m^3], lhv (lower heating value) [J/kg]."""
+
+    density: float
+    lhv: float
+
+
+@dataclasses.dataclass(frozen=True)
+class TransmissionSpec:
+    """Gearbox and couplings. gear_ratios [-] (gear 1 first, strictly
+    decreasing), gear_efficiencies [-], differential_ratio [-],
+    differential_efficiency [-], motor_coupling_ratio [-],
+    motor_coupling_efficiency [-], shift_down_speed / shift_up_speed [rad/s]
+    (engine-speed thresholds per gear)."""
+
+    gear_ratios: tuple[float, ...]
+    gear_efficiencies: tuple[float, ...]
+    differential_ratio: float
+    differential_efficiency: float
+    motor_coupling_ratio: float
+    motor_coupling_efficiency: float
+    shift_down_speed: tuple[float, ...]
+    shift_up_speed: tuple[float, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class EngineSpec:
+    """Engine. map_path (test-point CSV), torque_scale [-], fuel_scale [-],
+    max_torque [N m], max_power [W], max_speed [rad/s], idle_speed [rad/s],
+    idle_fuel_speed [rad/s] (speed at which the map gives idle fuel at 0 N m)."""
+
+    map_path: pathlib.Path
+    torque_scale: float
+    fuel_scale: float
+    max_torque: float
+    max_power: float
+    max_speed: float
+    idle_speed: float
+    idle_fuel_speed: float
+
+
+@dataclasses.dataclass(frozen=True)
+class MotorSpec:
+    """Motor. map_path (long efficiency CSV), torque_scale [-], speed_scale [-],
+    max_torque [N m] (> 0), min_torque [N m] (< 0), max_power [W]."""
+
+    map_path: pathlib.Path
+    torque_scale: float
+    speed_scale: float
+    max_torque: float
+    min_torque: float
+    max_power: float
+
+
+@dataclasses.dataclass(frozen=True)
+class BatterySpec:
+    """Battery pack. map_path (module table CSV), modules_in_series [-],
+    module_capacity [C] (capacity the module table was measured at),
+    capacity [C] (pack capacity Q), faradaic_efficiency [-], soc_min, soc_max,
+    soc_initial, soc_target [-]."""
+
+    map_path: pathlib.Path
+    modules_in_series: int
+    module_capacity: float
+    capacity: float
+    faradaic_efficiency: float
+    soc_min: float
+    soc_max: float
+    soc_initial: float
+    soc_target: float
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationSpec:
+    """Simulation. time_step [s]."""
+
+    time_step: float
+
+
+@dataclasses.dataclass(frozen=True)
+class VehicleSpec:
+    """A whole validated vehicle, SI units. ``source`` is the config file path
+    (or ``"<dict>"``)."""
+
+    name: str
+    chassis: ChassisSpec
+    environment: EnvironmentSpec
+    fuel: FuelSpec
+    transmission: TransmissionSpec
+    engine: EngineSpec
+    motor: MotorSpec
+    battery: BatterySpec
+    simulation: SimulationSpec
+    source: str
+
+
+# ------------------------------------------------------------------- schema
+# rule name -> (predicate on the value as written in YAML, allowed-text)
+_RULES = {
+    "pos": (lambda x: x > 0, "> 0"),
+    "nonneg": (lambda x: x >= 0, ">= 0"),
+    "nonpos": (lambda x: x <= 0, "<= 0"),
+    "neg": (lambda x: x < 0, "< 0"),
+    "eff": (lambda x: 0 < x <= 1, "in (0, 1]"),
+    "unit": (lambda x: 0 <= x <= 1, "in [0, 1]"),
+}
+
+# kinds: "num" number, "nums" list of numbers, "int" integer, "map" map name/path
+# section -> (dataclass, {yaml key: (field, kind, factor to SI, rule)})
+_SCHEMA: dict[str, tuple[type, dict[str, tuple[str, str, float, str | None]]]] = {
+    "chassis": (ChassisSpec, {
+        "mass_kg": ("mass", "num", 1.0, "pos"),
+        "wheel_radius_m": ("wheel_radius", "num", 1.0, "pos"),
+        "wheel_inertia_kgm2": ("wheel_inertia", "num", 1.0, "pos"),
+        "drag_area_m2": ("drag_area", "num", 1.0, "pos"),
+        "rolling_coefficient": ("rolling_coefficient", "num", 1.0, "nonneg"),
+        "rolling_coefficient_speed_s_per_m": ("rolling_coefficient_speed", "num", 1.0, "nonneg"),
+        "brake_torque_limit_nm": ("brake_torque_limit", "num", 1.0, "nonpos"),
+    }),
+    "environment": (EnvironmentSpec, {
+        "air_density_kg_m3": ("air_density", "num", 1.0, "pos"),
+        "gravity_m_s2": ("gravity", "num", 1.0, "pos"),
+    }),
+    "fuel": (FuelSpec, {
+        "density_kg_per_l": ("density", "num", 1000.0, "pos"),
+        "lhv_mj_per_kg": ("lhv", "num", 1e6, "pos"),
+    }),
+    "transmission": (TransmissionSpec, {
+        "gear_ratios": ("gear_ratios", "nums", 1.0, "pos"),
+        "gear_efficiencies": ("gear_efficiencies", "nums", 1.0, "eff"),
+        "differential_ratio": ("differential_ratio", "num", 1.0, "pos"),
+        "differential_efficiency": ("differential_efficiency", "num", 1.0, "eff"),
+        "motor_coupling_ratio": ("motor_coupling_ratio", "num", 1.0, "pos"),
+        "motor_coupling_efficiency": ("motor_coupling_efficiency", "num", 1.0, "eff"),
+        "shift_down_speed_rpm": ("shift_down_speed", "nums", _RPM, "pos"),
+        "shift_up_speed_rpm": ("shift_up_speed", "nums", _RPM, "pos"),
+    }),
+    "engine": (EngineSpec, {
+        "map": ("map_path", "map", 1.0, None),
+        "torque_scale": ("torque_scale", "num", 1.0, "pos"),
+        "fuel_scale": ("fuel_scale", "num", 1.0, "pos"),
+        "max_torque_nm": ("max_torque", "num", 1.0, "pos"),
+        "max_power_kw": ("max_power", "num", 1e3, "pos"),
+        "max_speed_rpm": ("max_speed", "num", _RPM, "pos"),
+        "idle_speed_rpm": ("idle_speed", "num", _RPM, "pos"),
+        "idle_fuel_speed_rpm": ("idle_fuel_speed", "num", _RPM, "pos"),
+    }),
+    "motor": (MotorSpec, {
+        "map": ("map_path", "map", 1.0, None),
+        "torque_scale": ("torque_scale", "num", 1.0, "pos"),
+        "speed_scale": ("speed_scale", "num", 1.0, "pos"),
+        "max_torque_nm": ("max_torque", "num", 1.0, "pos"),
+        "min_torque_nm": ("min_torque", "num", 1.0, "neg"),
+        "max_power_kw": ("max_power", "num", 1e3, "pos"),
+    }),
+    "battery": (BatterySpec, {
+        "map": ("map_path", "map", 1.0, None),
+        "modules_in_series": ("modules_in_series", "int", 1, "pos"),
+        "module_capacity_ah": ("module_capacity", "num", 3600.0, "pos"),
+        "capacity_ah": ("capacity", "num", 3600.0, "pos"),
+        "faradaic_efficiency": ("faradaic_efficiency", "num", 1.0, "eff"),
+        "soc_min": ("soc_min", "num", 1.0, "unit"),
+        "soc_max": ("soc_max", "num", 1.0, "unit"),
+        "soc_initial": ("soc_initial", "num", 1.0, "unit"),
+        "soc_target": ("soc_target", "num", 1.0, "unit"),
+    }),
+    "simulation": (SimulationSpec, {
+        "time_step_s": ("time_step", "num", 1.0, "pos"),
+    }),
+}
+_TOP_KEYS = ("name", *_SCHEMA)
+_MAX_GEARS = 10
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
+def _number(key: str, x: Any, rule: str | None, integer: bool = False) -> float | int:
+    """Check one scalar: a real number (int only if ``integer``), finite, obeying ``rule``."""
+    allowed = _RULES[rule][1] if rule else ""
+    what = ("an integer " if integer else "a finite number ") + allowed
+    if not _is_number(x) or (integer and not isinstance(x, numbers.Integral)):
+        got = "bool, which is not a number" if isinstance(x, bool) else type(x).__name__
+        raise ValueError(f"{key} = {x!r}: must be {what.strip()}; got {got}")
+    if not math.isfinite(x):
+        raise ValueError(f"{key} = {x!r}: must be {what.strip()}")
+    if rule and not _RULES[rule][0](x):
+        raise ValueError(f"{key} = {x!r}: out of range; must be {allowed}")
+    return int(x) if integer else float(x)
+
+
+def _field(key: str, kind: str, factor: float, rule: str | None, x: Any, base_dir):
+    """Validate one config entry and convert it to SI."""
+    if kind == "num":
+        if isinstance(x, (list, tuple)):
+            raise ValueError(f"{key} = {x!r}: must be a single number {_RULES[rule][1]}, not a list")
+        return _number(key, x, rule) * factor
+    if kind == "int":
+        return _number(key, x, rule, integer=True)
+    if kind == "nums":
+        if not isinstance(x, (list, tuple)):
+            raise ValueError(
+                f"{key} = {x!r}: must be a list of numbers, each {_RULES[rule][1]}; "
+                f"got {type(x).__name__}"
+            )
+        if not 1 <= len(x) <= _MAX_GEARS:
+            raise ValueError(f"{key} = {x!r}: must have 1 to {_MAX_GEARS} entries, got {len(x)}")
+        return tuple(_number(f"{key}[{i}]", v, rule) * factor for i, v in enumerate(x))
+    if kind == "map":
+        if not isinstance(x, str) or not x.strip():
+            raise ValueError(f"{key} = {x!r}: must be a shipped map name or a path to a CSV file (string)")
+        return resolve_map(key.split(".")[0], x, key, base_dir)
+    raise AssertionError(kind)
+
+
+def _section(name: str, raw: Any, base_dir) -> Any:
+    cls, fields = _SCHEMA[name]
+    if not isinstance(raw, Mapping):
+        raise ValueError(f"{name} = {raw!r}: must be a mapping with keys {', '.join(fields)}")
+    for k in raw:
+        if k not in fields:
+            raise ValueError(
+                f"{name}.{k}: unknown key (value {raw[k]!r}); allowed keys of {name}: {', '.join(fields)}"
+            )
+    values = {}
+    for k, (attr, kind, factor, rule) in fields.items():
+        if k not in raw:
+            raise ValueError(f"{name}.{k}: missing key; section {name} needs: {', '.join(fields)}")
+        values[attr] = _field(f"{name}.{k}", kind, factor, rule, raw[k], base_dir)
+    return cls(**values)
+
+
+def _cross_checks(raw: Mapping[str, Any]) -> None:
+    """Relations between fields (on the values as written, after per-field checks)."""
+    t, e, b = raw["transmission"], raw["engine"], raw["battery"]
+    g = t["gear_ratios"]
+    for i in range(1, len(g)):
+        if not g[i] < g[i - 1]:
+            raise ValueError(
+                f"transmission.gear_ratios = {list(g)!r}: must be sorted strictly decreasing "
+                f"(gear 1 first); entry {i} ({g[i]!r}) is not < entry {i - 1} ({g[i - 1]!r})"
+            )
+    for k in ("gear_efficiencies", "shift_down_speed_rpm", "shift_up_speed_rpm"):
+        if len(t[k]) != len(g):
+            raise ValueError(
+                f"transmission.{k} = {list(t[k])!r}: must have the same length as "
+                f"transmission.gear_ratios ({len(g)} entries), got {len(t[k])}"
+            )
+    for i, (lo, hi) in enumerate(zip(t["shift_down_speed_rpm"], t["shift_up_speed_rpm"])):
+        if not lo < hi:
+            raise ValueError(
+                f"transmission.shift_down_speed_rpm[{i}] = {lo!r}: must be < "
+                f"transmission.shift_up_speed_rpm[{i}] = {hi!r} (gear {i + 1})"
+            )
+    if not e["idle_speed_rpm"] < e["max_speed_rpm"]:
+        raise ValueError(
+            f"engine.idle_speed_rpm = {e['idle_speed_rpm']!r}: must be < "
+            f"engine.max_speed_rpm = {e['max_speed_rpm']!r}"
+        )
+    if not b["soc_min"] < b["soc_max"]:
+        raise ValueError(
+            f"battery.soc_min = {b['soc_min']!r}: must be < battery.soc_max = {b['soc_max']!r}"
+        )
+    for k in ("soc_initial", "soc_target"):
+        if not b["soc_min"] <= b[k] <= b["soc_max"]:
+            raise ValueError(
+                f"battery.{k} = {b[k]!r}: must lie in [battery.soc_min, battery.soc_max] = "
+                f"[{b['soc_min']!r}, {b['soc_max']!r}]"
+            )
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate mapping keys instead of keeping the last."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            k = self.construct_object(key_node, deep=deep)
+            if k in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {k!r}", key_node.start_mark
+                )
+            seen.add(k)
+        return super().construct_mapping(node, deep=deep)
+
+
+def default_config_path() -> pathlib.Path:
+    """Path of the shipped reference config (``hevjax/data/configs/scenic.yaml``)."""
+    return data_path("configs", "scenic.yaml")
+
+
+def _read_yaml(path: pathlib.Path) -> Any:
+    if not path.is_file():
+        raise ValueError(f"config file not found: {path}")
+    try:
+        text = path.read_text(encoding="utf-8")
+        raw = yaml.load(text, Loader=_UniqueKeyLoader)
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: cannot parse config as YAML: {exc}") from exc
+    if not isinstance(raw, Mapping):
+        raise ValueError(
+            f"{path}: top level must be a mapping with keys {', '.join(_TOP_KEYS)}; "
+            f"got {type(raw).__name__}"
+        )
+    return raw
+
+
+def load_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) -> VehicleSpec:
+    """Load and validate a vehicle config, converting every value to SI.
+
+    ``source``: path (str or Path) of a YAML file, a dict with the structure of
+    ``scenic.yaml``, or ``None`` for the shipped default
+    (:func:`default_config_path`).  Relative map paths in a YAML file are taken
+    relative to that file's folder; in a dict, relative to the working directory.
+    Raises ``ValueError`` naming the offending dotted key, its value and what is
+    allowed.
+    """
+    if source is None:
+        source = default_config_path()
+    if isinstance(source, Mapping):
+        raw, label, base_dir = source, "<dict>", None
+    elif isinstance(source, (str, pathlib.Path)):
+        path = pathlib.Path(source).expanduser()
+        raw, label, base_dir = _read_yaml(path), str(path), path.parent
+    else:
+        raise TypeError(f"load_config: source must be a path, a dict or None, got {type(source).__name__}")
+
+    for k in raw:
+        if k not in _TOP_KEYS:
+            raise ValueError(
+                f"{k}: unknown section (value {raw[k]!r}); allowed top-level keys: {', '.join(_TOP_KEYS)}"
+            )
+    for k in _TOP_KEYS:
+        if k not in raw:
+            raise ValueError(f"{k}: missing top-level key; top level needs: {', '.join(_TOP_KEYS)}")
+    name = raw["name"]
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"name = {name!r}: must be a non-empty string")
+    sections = {s: _section(s, raw[s], base_dir) for s in _SCHEMA}
+    _cross_checks(raw)
+    return VehicleSpec(name=name, **sections, source=label)

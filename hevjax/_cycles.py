@@ -1,0 +1,173 @@
+"""Driving cycles: the shipped library, CSV loading with validation, and padded batches.
+
+A cycle is a speed trace sampled every ``time_step`` seconds (1 s in the study),
+with an optional road slope per sample. Batches of cycles of different lengths
+are padded to a common length by repeating the last sample and carry a step
+mask, so that padded and unpadded simulation agree.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+from importlib import resources
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+_SPEED_COLUMNS = {"speed_kmh": 1 / 3.6, "speed_ms": 1.0}
+_SLOPE_COLUMNS = {"slope_rad": None, "grade_pct": "grade"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Cycle:
+    """One driving cycle (host side). ``speed`` m/s and ``slope`` rad per sample."""
+
+    name: str
+    speed: np.ndarray
+    slope: np.ndarray
+    time_step: float = 1.0
+
+    @property
+    def n_steps(self) -> int:
+        return self.speed.shape[0] - 1
+
+    @property
+    def duration(self) -> float:
+        """s"""
+        return self.n_steps * self.time_step
+
+    @property
+    def distance(self) -> float:
+        """m, trapezoidal integral of speed"""
+        return float(np.sum(0.5 * (self.speed[1:] + self.speed[:-1])) * self.time_step)
+
+
+def _cycle_dir():
+    return resources.files("hevjax") / "data" / "cycles"
+
+
+def shipped_cycles() -> list[str]:
+    """Names of the cycles shipped with hevjax."""
+    return sorted(p.name[:-4] for p in _cycle_dir().iterdir() if p.name.endswith(".csv"))
+
+
+def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step: float = 1.0) -> Cycle:
+    """Load a cycle CSV: ``time_s`` and ``speed_kmh`` or ``speed_ms``, optional ``slope_rad`` or ``grade_pct``.
+
+    Raises ``ValueError`` naming the file, the row and the value for: a missing or
+    unknown column set, fewer than 2 samples, a non-finite value, negative speed,
+    or a time column that is not uniform with step ``time_step``.
+    """
+    path = os.fspath(path)
+    name = name or os.path.splitext(os.path.basename(path))[0]
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as err:
+        raise ValueError(f"cycle file {path!r} cannot be read: {err.strerror}") from None
+    if not rows:
+        raise ValueError(f"cycle file {path!r} is empty; allowed: a header and at least 2 samples")
+    header = [h.strip() for h in rows[0]]
+    speed_cols = [c for c in header if c in _SPEED_COLUMNS]
+    slope_cols = [c for c in header if c in _SLOPE_COLUMNS]
+    allowed = "time_s, one of speed_kmh|speed_ms, optionally one of slope_rad|grade_pct"
+    if ("time_s" not in header or len(speed_cols) != 1 or len(slope_cols) > 1
+            or len(header) != 2 + len(slope_cols)):
+        raise ValueError(f"cycle file {path!r}: columns {header}; allowed: {allowed}")
+    data = rows[1:]
+    if len(data) < 2:
+        raise ValueError(f"cycle file {path!r}: {len(data)} samples; allowed: at least 2")
+    values = np.empty((len(data), len(header)))
+    for r, row in enumerate(data):
+        if len(row) != len(header):
+            raise ValueError(f"cycle file {path!r} row {r + 1}: {len(row)} fields; allowed: {len(header)}")
+        for c, text in enumerate(row):
+            try:
+                x = float(text)
+            except ValueError:
+                raise ValueError(f"cycle file {path!r} row {r + 1} column {header[c]}: {text!r} "
+                                 "is not a number") from None
+            if not math.isfinite(x):
+                raise ValueError(f"cycle file {path!r} row {r + 1} column {header[c]}: {text!r}; "
+                                 "allowed: a finite number")
+            values[r, c] = x
+    time = values[:, header.index("time_s")]
+    dt = np.diff(time)
+    bad = np.flatnonzero(np.abs(dt - time_step) > 1e-6 * time_step)
+    if bad.size:
+        r = bad[0] + 2
+        raise ValueError(f"cycle file {path!r} row {r}: time_s {time[r - 1]:g} after {time[r - 2]:g}; "
+                         f"allowed: increasing in uniform steps of {time_step:g} s")
+    speed = values[:, header.index(speed_cols[0])] * _SPEED_COLUMNS[speed_cols[0]]
+    neg = np.flatnonzero(speed < 0)
+    if neg.size:
+        raise ValueError(f"cycle file {path!r} row {neg[0] + 1} column {speed_cols[0]}: "
+                         f"{values[neg[0], header.index(speed_cols[0])]:g}; allowed: >= 0")
+    if slope_cols:
+        s = values[:, header.index(slope_cols[0])]
+        slope = np.arctan(s / 100.0) if slope_cols[0] == "grade_pct" else s
+    else:
+        slope = np.zeros_like(speed)
+    return Cycle(name=name, speed=speed, slope=slope, time_step=time_step)
+
+
+def load_cycle(name_or_path: "str | os.PathLike") -> Cycle:
+    """A shipped cycle by name, or a CSV file by path."""
+    text = os.fspath(name_or_path)
+    if text in shipped_cycles():
+        with resources.as_file(_cycle_dir() / f"{text}.csv") as p:
+            return load_cycle_csv(p, name=text)
+    if os.path.exists(text):
+        return load_cycle_csv(text)
+    raise ValueError(f"cycle {text!r} is neither a shipped cycle nor an existing CSV file; "
+                     f"shipped: {', '.join(shipped_cycles())}")
+
+
+def load_cycles(spec: "str | list") -> list[Cycle]:
+    """Cycles from a comma-separated list (or a list) of shipped names and CSV paths."""
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    items = [os.fspath(i).strip() if not isinstance(i, str) else i.strip() for i in items]
+    if not items or any(not i for i in items):
+        raise ValueError(f"--cycles {spec!r}: an empty name; allowed: shipped names or CSV paths, comma separated")
+    return [load_cycle(i) for i in items]
+
+
+class CycleBatch(eqx.Module):
+    """Cycles padded to a common length. Leading axis: cycle.
+
+    ``speed``/``slope`` hold samples (n_samples = max steps + 1); ``n_steps`` the
+    true number of steps of each cycle; :attr:`mask` marks valid steps.
+    """
+
+    speed: Float[Array, "batch n_samples"]  # m/s
+    slope: Float[Array, "batch n_samples"]  # rad
+    n_steps: Int[Array, " batch"]
+
+    @property
+    def mask(self):
+        n = self.speed.shape[-1] - 1
+        return jnp.arange(n) < self.n_steps[..., None]
+
+
+def batch_cycles(cycles: "list[Cycle]", length: int | None = None) -> CycleBatch:
+    """Pad ``cycles`` to ``length`` samples (default: the longest) by repeating the last sample."""
+    if not cycles:
+        raise ValueError("batch_cycles: no cycles; allowed: at least one")
+    steps = {c.time_step for c in cycles}
+    if len(steps) != 1:
+        raise ValueError(f"batch_cycles: time steps {sorted(steps)}; allowed: one common time step")
+    n = max(c.speed.shape[0] for c in cycles) if length is None else length
+    if n < max(c.speed.shape[0] for c in cycles):
+        raise ValueError(f"batch_cycles: length {n} is shorter than the longest cycle")
+
+    def pad(x):
+        return np.concatenate([x, np.full(n - x.shape[0], x[-1])])
+
+    return CycleBatch(speed=jnp.asarray(np.stack([pad(c.speed) for c in cycles]), dtype=float),
+                      slope=jnp.asarray(np.stack([pad(c.slope) for c in cycles]), dtype=float),
+                      n_steps=jnp.asarray([c.n_steps for c in cycles], dtype=jnp.int32))

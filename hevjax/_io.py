@@ -1,0 +1,32 @@
+"""Small host-side file helpers."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+
+def write_atomic(path: "str | os.PathLike", text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: never a half-written file."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: "str | os.PathLike", data) -> None:
+    """JSON to ``path`` atomically; ``-`` prints to standard output."""
+    text = json.dumps(data, indent=2, sort_keys=False) + "\n"
+    if os.fspath(path) == "-":
+        print(text, end="")
+    else:
+        write_atomic(path, text)

@@ -1,0 +1,327 @@
+"""The backward quasi-static powertrain model: the only place the physics lives.
+
+Conventions (MODEL.md section 2; thesis 1.2):
+
+* Step ``k`` lasts ``dt`` with constant acceleration ``a_k = (v_{k+1} - v_k) / dt``;
+  the road load and every shaft speed use the mean speed ``v_k + a_k dt / 2``, so
+  traction energy summed over a cycle equals the kinetic-energy change plus the
+  resistive losses plus ``m g dh`` exactly.
+* Torques are positive when driving the vehicle. Motor torque ``< 0`` is
+  generating. Battery current and power are positive when discharging.
+* At zero mean speed the vehicle is held by the brakes: no traction demand.
+* Engine: ``engine_on`` with no gear engaged (neutral, or standing still) is idle:
+  idle speed, zero torque, idle fuel. With a gear engaged the engine runs at
+  ``max(geared speed, idle speed)`` (the clutch slips below idle), its torque is
+  saturated to ``[0, T_max(omega)]`` (reported in ``engine_saturated``), and a
+  running engine at zero torque while the wheels do not ask for traction is in
+  fuel cut-off. ``engine_on = False`` opens the clutch: zero torque, zero fuel.
+* Given the engine torque the motor takes the rest of the wheel torque; the
+  brakes take only what the motor cannot absorb, or all of a braking demand when
+  the battery cannot accept the regenerated power (``regen_curtailed``).
+
+Core functions are written for one state and one control; batch them with
+``jax.vmap`` (see :func:`evaluate_candidates`).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._interp import interp1d, interp2d
+from ._params import Battery, VehicleParams
+
+
+class Status:
+    """Bits of :attr:`StepResult.status`; 0 means feasible."""
+
+    DEMAND_UNMET = 1  # engine + motor at their limits cannot deliver the wheel torque
+    BRAKE_LIMIT = 2  # braking beyond regeneration plus the mechanical brake limit
+    BATTERY_POWER = 4  # electric power beyond the pack's limit (negative discriminant)
+    SOC_LOW = 8  # next SOC below the window
+    SOC_HIGH = 16  # next SOC above the window
+    ENGINE_OVERSPEED = 32  # geared engine speed above the maximum
+    MOTOR_OVERSPEED = 64  # motor speed above the top of its map
+    NEUTRAL_TORQUE = 128  # engine torque asked while no gear is engaged
+
+    NAMES = {1: "demand_unmet", 2: "brake_limit", 4: "battery_power", 8: "soc_low", 16: "soc_high",
+             32: "engine_overspeed", 64: "motor_overspeed", 128: "neutral_torque"}
+
+    @classmethod
+    def describe(cls, code: int) -> list[str]:
+        """Names of the bits set in ``code`` (host side)."""
+        return [name for bit, name in cls.NAMES.items() if int(code) & bit]
+
+
+class Demand(eqx.Module):
+    """Exogenous input of one step: cycle sample, slope and the imposed gear."""
+
+    speed: Float[Array, ""]  # v_k, m/s
+    acceleration: Float[Array, ""]  # a_k, m/s^2
+    slope: Float[Array, ""]  # rad, > 0 uphill
+    gear: Int[Array, ""]  # 0 neutral, 1..n_gears
+
+
+class PowertrainState(eqx.Module):
+    """Dynamic state carried from step to step."""
+
+    soc: Float[Array, ""]
+    engine_on: Bool[Array, ""]
+
+
+class Control(eqx.Module):
+    """One control candidate u = engine torque (thesis 2.8); ``engine_on=False`` is engine off."""
+
+    engine_on: Bool[Array, ""]
+    engine_torque: Float[Array, ""]  # N m requested at the crankshaft, >= 0
+
+
+class StepResult(eqx.Module):
+    """Everything one step of one candidate yields. Energies over the step, SI units."""
+
+    fuel: Float[Array, ""]  # kg burnt over the step
+    wheel_torque: Float[Array, ""]  # T_pwt demanded, N m
+    wheel_speed: Float[Array, ""]  # rad/s
+    engine_torque: Float[Array, ""]  # N m applied
+    engine_speed: Float[Array, ""]  # rad/s (0 when off)
+    motor_torque: Float[Array, ""]  # N m, < 0 generating
+    motor_speed: Float[Array, ""]  # rad/s
+    brake_torque: Float[Array, ""]  # N m at the wheels, <= 0
+    motor_power: Float[Array, ""]  # electric power drawn by the inverter, W (< 0 charging)
+    battery_current: Float[Array, ""]  # terminal current, A (> 0 discharge)
+    soc: Float[Array, ""]  # next SOC
+    engine_on: Bool[Array, ""]  # next engine state
+    status: Int[Array, ""]  # Status bits, 0 = feasible
+    engine_saturated: Bool[Array, ""]  # requested engine torque was cut to the full-load curve
+    regen_curtailed: Bool[Array, ""]  # braking demand sent to the brakes: battery could not accept it
+
+    @property
+    def feasible(self) -> Bool[Array, ""]:
+        return self.status == 0
+
+
+def mean_speed(params: VehicleParams, demand: Demand):
+    """Mean speed over the step, m/s."""
+    return demand.speed + 0.5 * demand.acceleration * params.time_step
+
+
+def traction_force(params: VehicleParams, speed, acceleration, slope):
+    """F_traction = m_eq a + 1/2 rho A c_d v^2 + (f_r1 + f_r2 v) m g cos(theta) + m g sin(theta), N.
+
+    ``speed`` is the mean speed of the step; rolling resistance is zero at standstill.
+    """
+    c = params.chassis
+    aero = 0.5 * c.air_density * c.drag_area * speed**2
+    rolling = jnp.where(speed > 0, (c.rolling_coefficient + c.rolling_coefficient_speed * speed)
+                        * c.mass * c.gravity * jnp.cos(slope), 0.0)
+    return c.equivalent_mass * acceleration + aero + rolling + c.mass * c.gravity * jnp.sin(slope)
+
+
+def wheel_demand(params: VehicleParams, demand: Demand):
+    """Wheel torque T_pwt (N m) and wheel speed (rad/s) of the step (thesis 1.9, 1.14)."""
+    v = mean_speed(params, demand)
+    force = traction_force(params, v, demand.acceleration, demand.slope)
+    torque = jnp.where(v > 0, force * params.chassis.wheel_radius, 0.0)
+    return torque, v / params.chassis.wheel_radius
+
+
+def engine_max_torque(params: VehicleParams, speed):
+    """Full-load torque at engine speed ``speed`` (rad/s): curve capped by max torque and power."""
+    e = params.engine
+    curve = interp1d(speed, e.full_load_speed, e.full_load_torque)
+    power_cap = e.max_power / jnp.maximum(speed, 1e-6)
+    return jnp.clip(jnp.minimum(jnp.minimum(curve, e.max_torque), power_cap), 0.0, None)
+
+
+def engine_fuel_rate(params: VehicleParams, speed, torque):
+    """Fuel rate of a running engine from the map, kg/s (no idle or cut-off logic)."""
+    e = params.engine
+    return interp2d(speed, torque, e.speed, e.torque, e.fuel_rate)
+
+
+def motor_torque_limits(params: VehicleParams, speed):
+    """(min, max) motor torque at motor speed ``speed`` (rad/s): torque and power limits."""
+    m = params.motor
+    safe = jnp.where(speed > 0, speed, 1.0)
+    power_cap = jnp.where(speed > 0, m.max_power / safe, jnp.inf)
+    return jnp.maximum(m.min_torque, -power_cap), jnp.minimum(m.max_torque, power_cap)
+
+
+def motor_electric_power(params: VehicleParams, speed, torque):
+    """Inverter DC power (W, > 0 drawn) for shaft ``torque`` at ``speed`` (thesis 1.22-1.23)."""
+    m = params.motor
+    eta = interp2d(speed, torque, m.speed, m.torque, m.efficiency)
+    mech = torque * speed
+    return jnp.where(torque > 0, mech / eta, jnp.where(torque < 0, mech * eta, 0.0))
+
+
+def open_circuit_voltage(battery: Battery, soc):
+    return interp1d(soc, battery.soc, battery.open_circuit_voltage)
+
+
+def battery_current(battery: Battery, soc, power):
+    """Terminal current (A, > 0 discharge) for electric power ``power`` (W) (thesis 1.26).
+
+    I = (V_oc - sqrt(V_oc^2 - 4 P R)) / (2 R), written as 2 P / (V_oc + sqrt(.)) for
+    accuracy at small P. R is the discharge resistance for P > 0, the charge
+    resistance otherwise. Returns ``(current, feasible)``: ``feasible`` is False
+    where the discriminant is negative (power beyond the pack's limit); the
+    current there is the one at the limit, never the square root of ``|.|``.
+    """
+    voc = open_circuit_voltage(battery, soc)
+    r = jnp.where(power > 0, interp1d(soc, battery.soc, battery.discharge_resistance),
+                  interp1d(soc, battery.soc, battery.charge_resistance))
+    disc = voc**2 - 4.0 * power * r
+    feasible = disc >= 0
+    root = jnp.sqrt(jnp.where(feasible, disc, 0.0))
+    return 2.0 * power / (voc + root), feasible
+
+
+def soc_derivative_current(battery: Battery, current):
+    """Current that changes the charge (thesis 1.27): charging current times faradaic efficiency."""
+    return jnp.where(current < 0, current * battery.faradaic_efficiency, current)
+
+
+def engine_torque_for_demand(params: VehicleParams, demand: Demand):
+    """Crankshaft torque that alone meets a positive wheel demand in the step's gear (N m, >= 0)."""
+    t = params.transmission
+    torque, _ = wheel_demand(params, demand)
+    gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
+    ratio = t.gear_ratios[gi] * t.differential_ratio
+    eff = t.gear_efficiencies[gi] * t.differential_efficiency
+    return jnp.where((demand.gear > 0) & (torque > 0), torque / (ratio * eff), 0.0)
+
+
+def step(params: VehicleParams, state: PowertrainState, control: Control, demand: Demand) -> StepResult:
+    """One step of the powertrain for one state and one control candidate.
+
+    All inputs are scalars (0-d arrays); ``jax.vmap`` over any of them batches.
+    Argument order ``(params, state, control, exogenous)`` as everywhere in hevjax.
+    """
+    tr, en, mo, ba = params.transmission, params.engine, params.motor, params.battery
+    dt = params.time_step
+    wheel_torque, wheel_speed = wheel_demand(params, demand)
+    moving = wheel_speed > 0
+
+    # engine path (thesis 1.17-1.19): power always flows engine -> wheels
+    gi = jnp.clip(demand.gear - 1, 0, tr.gear_ratios.shape[0] - 1)
+    engine_ratio = tr.gear_ratios[gi] * tr.differential_ratio
+    engine_eff = tr.gear_efficiencies[gi] * tr.differential_efficiency
+    engaged = (demand.gear > 0) & moving
+    on = control.engine_on
+    running = on & engaged
+    idle = on & ~engaged
+    geared_speed = wheel_speed * engine_ratio
+    engine_speed = jnp.where(running, jnp.maximum(geared_speed, en.idle_speed), jnp.where(idle, en.idle_speed, 0.0))
+    t_max = engine_max_torque(params, engine_speed)
+    requested = control.engine_torque
+    engine_torque = jnp.where(running, jnp.clip(requested, 0.0, t_max), 0.0)
+    saturated = running & (requested > t_max)
+    cutoff = (engine_torque <= 0) & (wheel_torque <= 0)
+    fuel_rate = jnp.where(idle, en.idle_fuel_rate,
+                          jnp.where(running & ~cutoff, engine_fuel_rate(params, engine_speed, engine_torque), 0.0))
+
+    # motor path: the rest of the wheel torque, brakes for what the motor cannot absorb
+    motor_ratio = tr.motor_coupling_ratio * tr.differential_ratio
+    motor_eff = tr.motor_coupling_efficiency * tr.differential_efficiency
+    motor_speed = wheel_speed * motor_ratio
+    rest = wheel_torque - engine_torque * engine_ratio * engine_eff
+    needed = jnp.where(rest >= 0, rest / (motor_ratio * motor_eff), rest * motor_eff / motor_ratio)
+    t_min_m, t_max_m = motor_torque_limits(params, motor_speed)
+    motor_torque = jnp.clip(needed, t_min_m, t_max_m)
+    motor_at_wheel = jnp.where(motor_torque >= 0, motor_torque * motor_ratio * motor_eff,
+                               motor_torque * motor_ratio / motor_eff)
+    shortfall = rest - motor_at_wheel
+    unmet = shortfall > 1e-6 * jnp.maximum(1.0, jnp.abs(wheel_torque))
+    brake = jnp.minimum(shortfall, 0.0)
+
+    # battery (thesis 1.24-1.28)
+    motor_power = motor_electric_power(params, motor_speed, motor_torque)
+    current, power_ok = battery_current(ba, state.soc, motor_power)
+    soc_next = state.soc - soc_derivative_current(ba, current) * dt / ba.capacity
+    # braking the battery cannot take goes to the brakes
+    curtail = (wheel_torque < 0) & (motor_torque < 0) & (~power_ok | (soc_next > ba.soc_max))
+    motor_torque = jnp.where(curtail, 0.0, motor_torque)
+    motor_power = jnp.where(curtail, 0.0, motor_power)
+    current = jnp.where(curtail, 0.0, current)
+    soc_next = jnp.where(curtail, state.soc, soc_next)
+    power_ok = power_ok | curtail
+    brake = jnp.where(curtail, rest, brake)
+
+    S = Status
+    status = (jnp.where(unmet, S.DEMAND_UNMET, 0)
+              | jnp.where(brake < params.chassis.brake_torque_limit, S.BRAKE_LIMIT, 0)
+              | jnp.where(power_ok, 0, S.BATTERY_POWER)
+              | jnp.where(soc_next < ba.soc_min, S.SOC_LOW, 0)
+              | jnp.where(soc_next > ba.soc_max, S.SOC_HIGH, 0)
+              | jnp.where(running & (geared_speed > en.max_speed), S.ENGINE_OVERSPEED, 0)
+              | jnp.where(motor_speed > mo.max_speed, S.MOTOR_OVERSPEED, 0)
+              | jnp.where(idle & (requested > 0), S.NEUTRAL_TORQUE, 0))
+    return StepResult(fuel=fuel_rate * dt, wheel_torque=wheel_torque, wheel_speed=wheel_speed,
+                      engine_torque=engine_torque, engine_speed=engine_speed, motor_torque=motor_torque,
+                      motor_speed=motor_speed, brake_torque=brake, motor_power=motor_power,
+                      battery_current=current, soc=soc_next, engine_on=on, status=status.astype(jnp.int32),
+                      engine_saturated=saturated, regen_curtailed=curtail)
+
+
+def evaluate_candidates(params: VehicleParams, state: PowertrainState, controls: Control, demand: Demand) -> StepResult:
+    """:func:`step` for a batch of candidates ``controls`` (leading axis) at one state."""
+    return jax.vmap(step, in_axes=(None, None, 0, None))(params, state, controls, demand)
+
+
+def engine_candidates(params: VehicleParams, demand: Demand, n: int) -> Control:
+    """Engine off, then ``n`` running candidates evenly spaced on ``[0, T_max]`` at the step's speed.
+
+    ``n`` is static. Returns a :class:`Control` with leading axis ``n + 1``.
+    """
+    t = params.transmission
+    _, wheel_speed = wheel_demand(params, demand)
+    gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
+    speed = jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
+    levels = jnp.linspace(0.0, 1.0, n) * engine_max_torque(params, speed)
+    return Control(engine_on=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(n, bool)]),
+                   engine_torque=jnp.concatenate([jnp.zeros(1, levels.dtype), levels]))
+
+
+def shift_gears(params: VehicleParams, speed: Float[Array, " n_samples"], wheel_torque: Float[Array, " n_steps"]):
+    """Annex 2 gear shift law over one cycle (``lax.scan``); the same for every strategy.
+
+    ``speed``: cycle samples v_0..v_N (m/s); ``wheel_torque``: T_pwt of steps 0..N-1.
+    Returns the gear of each step (int32, 0 = neutral); step 0 is in neutral.
+    Rule on the previous gear g (engine speed at v_{k-1} in gear g, zero in neutral):
+    T_pwt > 0 and g = 0 -> 1; above the up-shift speed and g < n -> g + 1; below the
+    down-shift speed and g > 1 -> g - 1; v_k = 0 -> 0; else keep.
+    """
+    t = params.transmission
+    n_gears = t.gear_ratios.shape[0]
+
+    def body(g_prev, x):
+        v_prev, v_now, torque = x
+        gi = jnp.maximum(g_prev, 1) - 1
+        w_eng = jnp.where(g_prev != 0, v_prev / params.chassis.wheel_radius * t.gear_ratios[gi]
+                          * t.differential_ratio, 0.0)
+        g = jnp.where((torque > 0) & (g_prev == 0), 1,
+             jnp.where((w_eng > t.shift_up_speed[gi]) & (g_prev < n_gears), g_prev + 1,
+              jnp.where((w_eng < t.shift_down_speed[gi]) & (g_prev > 1), g_prev - 1,
+               jnp.where(v_now == 0, 0, g_prev))))
+        g = g.astype(jnp.int32)
+        return g, g
+
+    n_steps = wheel_torque.shape[0]
+    xs = (speed[: n_steps - 1], speed[1:n_steps], wheel_torque[1:])
+    _, gears = jax.lax.scan(body, jnp.int32(0), xs)
+    return jnp.concatenate([jnp.zeros(1, jnp.int32), gears])
+
+
+def cycle_demand(params: VehicleParams, speed: Float[Array, " n_samples"], slope: Float[Array, " n_samples"]) -> Demand:
+    """Per-step :class:`Demand` of a cycle sampled every ``time_step`` (speeds v_0..v_N, slope per sample).
+
+    Step k uses slope[k]. Returns a Demand with leading axis N = n_samples - 1.
+    """
+    acceleration = (speed[1:] - speed[:-1]) / params.time_step
+    demand = Demand(speed=speed[:-1], acceleration=acceleration, slope=slope[:-1],
+                    gear=jnp.zeros(speed.shape[0] - 1, jnp.int32))
+    torque, _ = jax.vmap(wheel_demand, in_axes=(None, 0))(params, demand)
+    return eqx.tree_at(lambda d: d.gear, demand, shift_gears(params, speed, torque))
