@@ -1,0 +1,22 @@
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import hypothesis  # noqa: E402
+import pytest  # noqa: E402
+
+import hevjax  # noqa: E402
+
+hypothesis.settings.register_profile("default", deadline=None, max_examples=60, derandomize=True)
+hypothesis.settings.register_profile("thorough", deadline=None, max_examples=1000)
+hypothesis.settings.load_profile("default")
+
+
+@pytest.fixture(scope="session")
+def params():
+    return hevjax.load_vehicle()
+
+
+@pytest.fixture(scope="session")
+def all_cycles():
+    return [hevjax.load_cycle(name) for name in hevjax.shipped_cycles()]
