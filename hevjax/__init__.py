@@ -29,6 +29,7 @@ from ._powertrain import (
     wheel_demand,
 )
 from ._simulate import Solution, Summary, fuel_l_per_100km, simulate
+from . import _io
 from ._validation import engine_fit_report
 
 __version__ = "0.1.0"
