@@ -5,7 +5,34 @@ The public API is re-exported here from private modules.
 
 from ._config import VehicleSpec, default_config_path, load_config
 from ._control import AbstractController, Thermal
-from ._cycles import Cycle, CycleBatch, batch_cycles, load_cycle, load_cycle_csv, load_cycles, shipped_cycles
+from ._cycles import (
+    Cycle,
+    CycleBatch,
+    batch_cycles,
+    cycle_csv_text,
+    cycle_statistics,
+    load_cycle,
+    load_cycle_csv,
+    load_cycles,
+    load_random100,
+    random100_kinds,
+    random100_names,
+    reference_cycles,
+    shipped_cycles,
+)
+from ._generate import (
+    Plausibility,
+    classify,
+    compare_to_reference,
+    generate_cycles,
+    generate_random100,
+    ks_distance,
+    plausible,
+    reference_driver_model,
+    sample_traces,
+    write_cycle_set,
+)
+from ._markov import DriverModel, fit_driver_model, load_driver_model, save_driver_model
 from ._params import Battery, Chassis, Engine, Motor, Transmission, VehicleParams, load_vehicle, params_from_spec
 from ._powertrain import (
     Control,

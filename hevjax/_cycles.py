@@ -19,8 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-_SPEED_COLUMNS = {"speed_kmh": 1 / 3.6, "speed_ms": 1.0}
+_SPEED_COLUMNS = {"speed_kmh": 3.6, "speed_ms": 1.0}  # divisor to m/s
 _SLOPE_COLUMNS = {"slope_rad": None, "grade_pct": "grade"}
+MAX_ACCELERATION = 10.0  # m/s^2, beyond which a trace is taken for a data error
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,12 +57,15 @@ def shipped_cycles() -> list[str]:
     return sorted(p.name[:-4] for p in _cycle_dir().iterdir() if p.name.endswith(".csv"))
 
 
-def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step: float = 1.0) -> Cycle:
+def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step: float = 1.0,
+                   resample: bool = False) -> Cycle:
     """Load a cycle CSV: ``time_s`` and ``speed_kmh`` or ``speed_ms``, optional ``slope_rad`` or ``grade_pct``.
 
     Raises ``ValueError`` naming the file, the row and the value for: a missing or
     unknown column set, fewer than 2 samples, a non-finite value, negative speed,
-    or a time column that is not uniform with step ``time_step``.
+    an acceleration beyond +-``MAX_ACCELERATION`` m/s^2, or a time column that is
+    not increasing in uniform steps of ``time_step``. With ``resample=True`` an
+    increasing but non-uniform time column is linearly resampled to ``time_step``.
     """
     path = os.fspath(path)
     name = name or os.path.splitext(os.path.basename(path))[0]
@@ -98,16 +102,32 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
             values[r, c] = x
     time = values[:, header.index("time_s")]
     dt = np.diff(time)
+    if resample:
+        bad = np.flatnonzero(dt <= 0)
+        if bad.size:
+            r = bad[0] + 2
+            raise ValueError(f"cycle file {path!r} row {r}: time_s {time[r - 1]:g} after {time[r - 2]:g}; "
+                             "allowed: strictly increasing")
+        grid = time[0] + time_step * np.arange(int(np.floor((time[-1] - time[0]) / time_step + 1e-9)) + 1)
+        values = np.stack([np.interp(grid, time, values[:, c]) for c in range(values.shape[1])], axis=1)
+        time = grid
+        dt = np.diff(time)
     bad = np.flatnonzero(np.abs(dt - time_step) > 1e-6 * time_step)
     if bad.size:
         r = bad[0] + 2
         raise ValueError(f"cycle file {path!r} row {r}: time_s {time[r - 1]:g} after {time[r - 2]:g}; "
-                         f"allowed: increasing in uniform steps of {time_step:g} s")
-    speed = values[:, header.index(speed_cols[0])] * _SPEED_COLUMNS[speed_cols[0]]
+                         f"allowed: increasing in uniform steps of {time_step:g} s (or resample=True)")
+    speed = values[:, header.index(speed_cols[0])] / _SPEED_COLUMNS[speed_cols[0]]
     neg = np.flatnonzero(speed < 0)
     if neg.size:
         raise ValueError(f"cycle file {path!r} row {neg[0] + 1} column {speed_cols[0]}: "
                          f"{values[neg[0], header.index(speed_cols[0])]:g}; allowed: >= 0")
+    accel = np.diff(speed) / time_step
+    fast = np.flatnonzero(np.abs(accel) > MAX_ACCELERATION)
+    if fast.size:
+        r = fast[0] + 2
+        raise ValueError(f"cycle file {path!r} row {r}: acceleration {accel[fast[0]]:.3g} m/s^2; "
+                         f"allowed: within +-{MAX_ACCELERATION:g} m/s^2")
     if slope_cols:
         s = values[:, header.index(slope_cols[0])]
         slope = np.arctan(s / 100.0) if slope_cols[0] == "grade_pct" else s
@@ -116,25 +136,94 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
     return Cycle(name=name, speed=speed, slope=slope, time_step=time_step)
 
 
+RANDOM100 = "random100"
+
+
+def _random100_dir():
+    return resources.files("hevjax") / "data" / RANDOM100
+
+
+def random100_names() -> list[str]:
+    """Names of the 100 cycles of the default benchmark set, in order."""
+    with resources.as_file(_random100_dir() / "index.csv") as p, open(p, newline="") as fh:
+        return [row["name"] for row in csv.DictReader(fh)]
+
+
+def random100_kinds() -> dict[str, str]:
+    """Kind (urban, suburban, mixed) of each cycle of the default benchmark set."""
+    with resources.as_file(_random100_dir() / "index.csv") as p, open(p, newline="") as fh:
+        return {row["name"]: row["kind"] for row in csv.DictReader(fh)}
+
+
+def load_random100() -> list[Cycle]:
+    """The default benchmark set: 100 generated cycles (see :func:`hevjax.generate_random100`)."""
+    out = []
+    for name in random100_names():
+        with resources.as_file(_random100_dir() / f"{name}.csv") as p:
+            out.append(load_cycle_csv(p, name=name))
+    return out
+
+
+def reference_cycles() -> list[Cycle]:
+    """The reference database: every shipped regulatory and real-world cycle."""
+    return [load_cycle(name) for name in shipped_cycles()]
+
+
 def load_cycle(name_or_path: "str | os.PathLike") -> Cycle:
     """A shipped cycle by name, or a CSV file by path."""
     text = os.fspath(name_or_path)
     if text in shipped_cycles():
         with resources.as_file(_cycle_dir() / f"{text}.csv") as p:
             return load_cycle_csv(p, name=text)
+    if text.startswith(RANDOM100 + "_") and text in random100_names():
+        with resources.as_file(_random100_dir() / f"{text}.csv") as p:
+            return load_cycle_csv(p, name=text)
     if os.path.exists(text):
         return load_cycle_csv(text)
     raise ValueError(f"cycle {text!r} is neither a shipped cycle nor an existing CSV file; "
-                     f"shipped: {', '.join(shipped_cycles())}")
+                     f"shipped: {', '.join(shipped_cycles())}, {RANDOM100} (the set) or its members")
 
 
 def load_cycles(spec: "str | list") -> list[Cycle]:
-    """Cycles from a comma-separated list (or a list) of shipped names and CSV paths."""
+    """Cycles from a comma-separated list (or a list) of shipped names, ``random100`` and CSV paths."""
     items = spec.split(",") if isinstance(spec, str) else list(spec)
-    items = [os.fspath(i).strip() if not isinstance(i, str) else i.strip() for i in items]
+    items = [os.fspath(i).strip() for i in items]
     if not items or any(not i for i in items):
         raise ValueError(f"--cycles {spec!r}: an empty name; allowed: shipped names or CSV paths, comma separated")
-    return [load_cycle(i) for i in items]
+    out = []
+    for item in items:
+        out.extend(load_random100() if item == RANDOM100 else [load_cycle(item)])
+    return out
+
+
+def cycle_csv_text(cycle: Cycle) -> str:
+    """CSV text of a cycle: ``time_s,speed_kmh`` (and ``slope_rad`` when not flat), speeds to 0.001 km/h."""
+    flat = not np.any(cycle.slope)
+    lines = ["time_s,speed_kmh" + ("" if flat else ",slope_rad")]
+    for k, v in enumerate(cycle.speed):
+        t = k * cycle.time_step
+        time = f"{t:g}"
+        lines.append(f"{time},{v * 3.6:.3f}" + ("" if flat else f",{float(cycle.slope[k])!r}"))
+    return "\n".join(lines) + "\n"
+
+
+def cycle_statistics(cycle: Cycle) -> dict:
+    """Duration (s), distance (km), mean / max / mean-moving speed (km/h), stop share, stops,
+    relative positive acceleration RPA (m/s^2) and the extreme accelerations (m/s^2)."""
+    v = cycle.speed
+    a = np.diff(v) / cycle.time_step
+    vm = 0.5 * (v[1:] + v[:-1])
+    stop = v == 0
+    moving = v[~stop]
+    distance = cycle.distance
+    edges = np.diff(np.concatenate([[0], stop.astype(int), [0]]))
+    return dict(duration_s=cycle.duration, distance_km=distance / 1e3,
+                mean_speed_kmh=distance / cycle.duration * 3.6 if cycle.duration else 0.0,
+                max_speed_kmh=float(v.max() * 3.6),
+                mean_moving_speed_kmh=float(moving.mean() * 3.6) if moving.size else 0.0,
+                stop_share=float(stop.mean()), stops=int((edges == 1).sum()),
+                rpa_m_s2=float(np.sum(vm * np.maximum(a, 0)) * cycle.time_step / distance) if distance else 0.0,
+                max_acceleration_m_s2=float(a.max()), max_deceleration_m_s2=float(a.min()))
 
 
 class CycleBatch(eqx.Module):

@@ -9,13 +9,18 @@ import tempfile
 
 def write_atomic(path: "str | os.PathLike", text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename: never a half-written file."""
+    write_atomic_bytes(path, text.encode())
+
+
+def write_atomic_bytes(path: "str | os.PathLike", data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

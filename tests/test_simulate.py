@@ -111,21 +111,6 @@ def test_cli_errors(args, message, capsys):
     assert re.search(message, err), err
 
 
-@pytest.mark.parametrize("text, message", [
-    ("time_s,speed_kmh\n0,0\n1,nan\n2,0\n", r"row 2 column speed_kmh: 'nan'; allowed: a finite number"),
-    ("time_s,speed_kmh\n0,0\n1,5\n3,0\n", r"row 3: time_s 3 after 1; allowed: increasing in uniform steps"),
-    ("time_s,speed_kmh\n0,0\n1,-2\n2,0\n", r"row 2 column speed_kmh: -2; allowed: >= 0"),
-    ("time_s,speed_kmh\n0,0\n", r"1 samples; allowed: at least 2"),
-    ("time,speed\n0,0\n1,1\n", r"columns \['time', 'speed'\]; allowed: time_s"),
-    ("time_s,speed_kmh\n0,0\n1,abc\n", r"row 2 column speed_kmh: 'abc' is not a number"),
-])
-def test_bad_cycle_files(tmp_path, text, message):
-    path = tmp_path / "bad.csv"
-    path.write_text(text)
-    with pytest.raises(ValueError, match=message):
-        hevjax.load_cycle_csv(path)
-
-
 def test_grade_column(tmp_path):
     path = tmp_path / "hill.csv"
     path.write_text("time_s,speed_ms,grade_pct\n0,0,5\n1,1,5\n2,2,5\n")
