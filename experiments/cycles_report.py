@@ -44,6 +44,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.colors as mcolors  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -118,6 +119,11 @@ def pooled(cycles):
 
 def set_statistics(cycles) -> dict:
     st = [hevjax.cycle_statistics(c) for c in cycles]
+    steps = sum(c.n_steps for c in cycles)
+    zero = sum(int(np.sum(np.diff(c.speed) == 0)) for c in cycles)
+    at_speed = [(c.speed[:-1] > 0) & (c.speed[1:] > 0) for c in cycles]
+    n_at_speed = sum(int(m.sum()) for m in at_speed)
+    hold_at_speed = sum(int(np.sum((np.diff(c.speed) == 0) & m)) for c, m in zip(cycles, at_speed))
     col = {k: np.array([s[k] for s in st], float) for k in st[0]}
     runs = np.concatenate([interior_stop_runs(c) for c in cycles])
     dist, dur = col["distance_km"], col["duration_s"]
@@ -140,6 +146,7 @@ def set_statistics(cycles) -> dict:
         rpa_m_s2_pooled=float(np.sum(col["rpa_m_s2"] * dist) / dist.sum()),
         max_acceleration_m_s2=float(col["max_acceleration_m_s2"].max()),
         max_deceleration_m_s2=float(col["max_deceleration_m_s2"].min()),
+        zero_acceleration_share=zero / steps, hold_share_at_speed=hold_at_speed / n_at_speed,
         stop_runs=int(runs.size),
         stop_duration_median_s=float(np.median(runs)) if runs.size else float("nan"),
         stop_duration_p90_s=float(np.percentile(runs, 90)) if runs.size else float("nan"),
@@ -266,6 +273,8 @@ def plot_duration_distance(ref, r100, kinds, path):
     ax.set_ylabel("distance, km (log)")
     ticks = [300, 500, 1000, 2000, 3000]
     ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     yt = [1, 2, 5, 10, 20, 50, 100]
     ax.set_yticks(yt, [str(t) for t in yt])
     ax.set_xlim(250, 4000)
@@ -334,7 +343,8 @@ def plot_markov(model, path) -> dict:
     cmap = plt.get_cmap("coolwarm")
     for n, a in enumerate(shown):
         j = int(np.argmin(np.abs(acc - a)))
-        ax1.step(acc, p[j], where="mid", color=cmap(n / (len(shown) - 1)), lw=1.4,
+        colour = "k" if a == 0 else cmap(n / (len(shown) - 1))
+        ax1.step(acc, p[j], where="mid", color=colour, lw=1.4,
                  label=f"a$_k$ = {acc[j]:+.2f}: n = {count[j]}, r = {radius[j]}, hold {hold[j]:.2f}")
     ax1.set_yscale("log")
     ax1.set_ylim(1e-4, 1.0)
@@ -382,9 +392,11 @@ def main(argv=None) -> int:
     # 5. timing first, so that the first call really includes the compilation
     timing = []
     regenerated_ok = True
-    for _ in range(2):
+    rounds = []
+    for n in range(2):
         t0 = time.perf_counter()
-        cycles, gen_kinds = hevjax.generate_random100()
+        cycles, gen_kinds = hevjax.generate_random100(progress=(lambda r, got, total: rounds.append(r)) if n == 0
+                                                      else None)
         timing.append(time.perf_counter() - t0)
         regenerated_ok &= (len(cycles) == len(r100)
                            and all(a.name == b.name and np.array_equal(a.speed, b.speed) for a, b in zip(cycles, r100))
@@ -423,7 +435,15 @@ def main(argv=None) -> int:
                "pass" if ks_ok["acceleration"] else "FAIL"],
               ["speed", f"{ks['ks_speed']:.4f}", f"{KS_SPEED_MAX:.2f}", "pass" if ks_ok["speed"] else "FAIL"]], out)
 
-    names = list(stats)
+    print("\nReference database (hevjax.reference_cycles(); class: the top-speed rule of hevjax.classify)", file=out)
+    ref_rows = []
+    for c in ref:
+        st = hevjax.cycle_statistics(c)
+        ref_rows.append([c.name, f"{st['duration_s']:.0f}", f"{st['distance_km']:.3f}", f"{st['mean_speed_kmh']:.1f}",
+                         f"{st['max_speed_kmh']:.1f}", f"{st['stop_share']:.3f}", st["stops"],
+                         f"{st['rpa_m_s2']:.3f}", hevjax.classify(c)])
+    md_table(["cycle", "s", "km", "mean km/h", "max km/h", "stop share", "stops", "RPA m/s²", "class"], ref_rows, out)
+
     print("\nCycle statistics (hevjax.cycle_statistics; 'mean' = mean over the cycles of the set, "
           "'pooled' = total over the set)", file=out)
     md_table(["set", "cycles", "duration mean s", "min s", "max s", "distance mean km", "min km", "max km",
@@ -439,6 +459,11 @@ def main(argv=None) -> int:
                f"{s['stop_share_pooled']:.3f}", f"{s['rpa_m_s2_mean']:.3f}", f"{s['rpa_m_s2_pooled']:.3f}",
                f"{s['max_acceleration_m_s2']:.2f}", f"{s['max_deceleration_m_s2']:.2f}"]
               for n, s in stats.items()], out)
+    print("\nExact holds: share of the steps with a_k = 0 exactly (all steps, standstill included; and among the "
+          "steps at speed, v_k > 0 and v_k+1 > 0)", file=out)
+    md_table(["set", "a = 0, all steps", "a = 0, steps at speed"],
+             [[n, f"{s['zero_acceleration_share']:.3f}", f"{s['hold_share_at_speed']:.3f}"] for n, s in stats.items()],
+             out)
     print("\nStops: 'stops/cycle' counts every standstill run (hevjax.cycle_statistics 'stops', initial and "
           "final standstill included);\nthe stop-duration columns use the interior runs only (a run touching "
           "the first or last sample is left out)", file=out)
@@ -455,6 +480,7 @@ def main(argv=None) -> int:
               ["moving samples", summary["samples"]],
               ["nodes with own fit (radius 0)",
                f"{summary['nodes_with_own_fit']} of {summary['speed_nodes'] * summary['acceleration_nodes']}"],
+              ["nodes without any sample", int((np.asarray(model.count) == 0).sum())],
               ["max fallback radius", summary["max_fallback_radius"]],
               ["key-off probability per standstill s", f"{summary['key_off_probability']:.5f}"],
               ["take-off probability per standstill s", f"{summary['take_off_probability']:.5f}"],
@@ -476,6 +502,9 @@ def main(argv=None) -> int:
               ["2nd (after compilation)", f"{timing[1]:.2f}", f"{GENERATION_MAX_S:.0f}",
                "pass" if timing[1] < GENERATION_MAX_S else "FAIL", "yes" if regenerated_ok else "NO"]], out)
 
+    print(f"({rounds[-1]} rounds of 256 candidate traces of at most 3600 samples each were needed; "
+          "cf. docs/performance.md)", file=out)
+
     print("\nExample cycles (per kind, the cycle whose duration is nearest the kind's median): "
           + ", ".join(f"{k} {c.name}" for k, c in examples.items()), file=out)
     print(f"\nfigures written to {figures}/: cycles_speed_distribution.png, cycles_acceleration_distribution.png, "
@@ -489,11 +518,11 @@ def main(argv=None) -> int:
             driver_model=summary, markov_40kmh=markov40,
             plausibility=dataclasses.asdict(criteria),
             mix=_generate.RANDOM100_MIX, seed=_generate.RANDOM100_SEED,
-            generation_s=dict(first_with_compilation=timing[0], after_compilation=timing[1],
+            generation_s=dict(first_with_compilation=timing[0], after_compilation=timing[1], rounds=rounds[-1],
                               limit=GENERATION_MAX_S, regenerated_bit_for_bit=regenerated_ok,
                               backend=jax.default_backend(), cpu_count=os.cpu_count()),
             examples={k: c.name for k, c in examples.items()},
-            reference_cycles=[c.name for c in ref]))
+            reference_cycles={c.name: dict(hevjax.cycle_statistics(c), kind=hevjax.classify(c)) for c in ref}))
     ok = all(ks_ok.values()) and timing[1] < GENERATION_MAX_S and regenerated_ok
     return 0 if ok else 1
 

@@ -3,8 +3,8 @@
 The public API is re-exported here from private modules.
 """
 
-from ._config import VehicleSpec, default_config_path, load_config
-from ._control import AbstractController, Thermal
+from ._config import VehicleSpec, default_config_path, load_config, load_strategy_config
+from ._control import AbstractController, Heuristic, Thermal
 from ._cycles import (
     Cycle,
     CycleBatch,
@@ -55,7 +55,16 @@ from ._powertrain import (
     traction_force,
     wheel_demand,
 )
-from ._simulate import Solution, Summary, fuel_l_per_100km, simulate
+from ._simulate import (
+    Solution,
+    Summary,
+    fuel_l_per_100km,
+    simulate,
+    simulate_initial_soc,
+    simulate_sweep,
+    stack_controllers,
+    to_numpy,
+)
 from . import _io
 from ._validation import engine_fit_report
 

@@ -277,8 +277,8 @@ def _field(key: str, kind: str, factor: float, rule: str | None, x: Any, base_di
     raise AssertionError(kind)
 
 
-def _section(name: str, raw: Any, base_dir) -> Any:
-    cls, fields = _SCHEMA[name]
+def _section(name: str, raw: Any, base_dir, schema=None) -> Any:
+    cls, fields = (_SCHEMA if schema is None else schema)[name]
     if not isinstance(raw, Mapping):
         raise ValueError(f"{name} = {raw!r}: must be a mapping with keys {', '.join(fields)}")
     for k in raw:
@@ -403,3 +403,67 @@ def load_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) ->
     sections = {s: _section(s, raw[s], base_dir) for s in _SCHEMA}
     _cross_checks(raw)
     return VehicleSpec(name=name, **sections, source=label)
+
+
+# ------------------------------------------------------------------- strategies
+
+
+@dataclasses.dataclass(frozen=True)
+class HeuristicSpec:
+    """Thresholds of the rule-based strategy (thesis Fig. 2.3), SI units."""
+
+    soc_low: float  # charge mode from here (until soc_high)
+    soc_high: float  # electric-first mode from here (until soc_low)
+    engine_min_power: float  # W, P_eng,min
+    acceleration_max: float  # m/s^2, a_max: full engine power at or above
+    charge_power_max: float  # W, battery charge-power limit (> 0)
+    discharge_power_max: float  # W, battery discharge-power limit (> 0)
+    candidates: int  # engine-torque candidates per step
+
+
+@dataclasses.dataclass(frozen=True)
+class StrategiesSpec:
+    heuristic: HeuristicSpec
+    source: str
+
+
+_STRATEGY_SCHEMA = {
+    "heuristic": (HeuristicSpec, {
+        "soc_low": ("soc_low", "num", 1.0, "unit"),
+        "soc_high": ("soc_high", "num", 1.0, "unit"),
+        "engine_min_power_kw": ("engine_min_power", "num", 1e3, "nonneg"),
+        "acceleration_max_m_s2": ("acceleration_max", "num", 1.0, "pos"),
+        "battery_charge_power_max_kw": ("charge_power_max", "num", 1e3, "pos"),
+        "battery_discharge_power_max_kw": ("discharge_power_max", "num", 1e3, "pos"),
+        "candidates": ("candidates", "int", 1, "pos"),
+    }),
+}
+
+
+def default_strategies_path() -> pathlib.Path:
+    """Path of the shipped strategy config (``hevjax/data/configs/strategies.yaml``)."""
+    return data_path("configs", "strategies.yaml")
+
+
+def load_strategy_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) -> StrategiesSpec:
+    """Load and validate the strategies' calibration config (YAML path, dict, or ``None``: shipped)."""
+    if source is None:
+        source = default_strategies_path()
+    if isinstance(source, Mapping):
+        raw, label = source, "<dict>"
+    elif isinstance(source, (str, pathlib.Path)):
+        path = pathlib.Path(source).expanduser()
+        raw, label = _read_yaml(path), str(path)
+    else:
+        raise TypeError(f"load_strategy_config: source must be a path, a dict or None, got {type(source).__name__}")
+    for k in raw:
+        if k not in _STRATEGY_SCHEMA:
+            raise ValueError(f"{k}: unknown section (value {raw[k]!r}); allowed: {', '.join(_STRATEGY_SCHEMA)}")
+    for k in _STRATEGY_SCHEMA:
+        if k not in raw:
+            raise ValueError(f"{k}: missing section; the strategy config needs: {', '.join(_STRATEGY_SCHEMA)}")
+    sections = {k: _section(k, raw[k], None, _STRATEGY_SCHEMA) for k in _STRATEGY_SCHEMA}
+    h = raw["heuristic"]
+    if not h["soc_low"] < h["soc_high"]:
+        raise ValueError(f"heuristic.soc_low = {h['soc_low']!r}: must be < heuristic.soc_high = {h['soc_high']!r}")
+    return StrategiesSpec(**sections, source=label)

@@ -86,11 +86,13 @@ class StepResult(eqx.Module):
     wheel_speed: Float[Array, ""]  # rad/s
     engine_torque: Float[Array, ""]  # N m applied
     engine_speed: Float[Array, ""]  # rad/s (0 when off)
+    clutch_speed: Float[Array, ""]  # gearbox input shaft speed, rad/s (0 in neutral; < engine speed when slipping)
     motor_torque: Float[Array, ""]  # N m, < 0 generating
     motor_speed: Float[Array, ""]  # rad/s
     brake_torque: Float[Array, ""]  # N m at the wheels, <= 0
     motor_power: Float[Array, ""]  # electric power drawn by the inverter, W (< 0 charging)
     battery_current: Float[Array, ""]  # terminal current, A (> 0 discharge)
+    open_circuit_voltage: Float[Array, ""]  # V, at the step's SOC
     soc: Float[Array, ""]  # next SOC
     engine_on: Bool[Array, ""]  # next engine state
     status: Int[Array, ""]  # Status bits, 0 = feasible
@@ -133,6 +135,16 @@ def engine_max_torque(params: VehicleParams, speed):
     curve = interp1d(speed, e.full_load_speed, e.full_load_torque)
     power_cap = e.max_power / jnp.maximum(speed, 1e-6)
     return jnp.clip(jnp.minimum(jnp.minimum(curve, e.max_torque), power_cap), 0.0, None)
+
+
+def engine_optimal_torque(params: VehicleParams, speed, n: int = 64):
+    """Torque of minimum BSFC at engine ``speed`` (the optimal operating line), N m.
+
+    Searched on ``n`` (static) torques between 0 and the full-load torque.
+    """
+    levels = jnp.linspace(1.0 / n, 1.0, n) * engine_max_torque(params, speed)
+    bsfc = engine_fuel_rate(params, speed, levels) / (levels * jnp.maximum(speed, 1e-6))
+    return levels[jnp.argmin(bsfc)]
 
 
 def engine_fuel_rate(params: VehicleParams, speed, torque):
@@ -260,9 +272,10 @@ def step(params: VehicleParams, state: PowertrainState, control: Control, demand
               | jnp.where(motor_speed > mo.max_speed, S.MOTOR_OVERSPEED, 0)
               | jnp.where(idle & (requested > 0), S.NEUTRAL_TORQUE, 0))
     return StepResult(fuel=fuel_rate * dt, wheel_torque=wheel_torque, wheel_speed=wheel_speed,
-                      engine_torque=engine_torque, engine_speed=engine_speed, motor_torque=motor_torque,
+                      engine_torque=engine_torque, engine_speed=engine_speed,
+                      clutch_speed=jnp.where(running, geared_speed, 0.0), motor_torque=motor_torque,
                       motor_speed=motor_speed, brake_torque=brake, motor_power=motor_power,
-                      battery_current=current, soc=soc_next, engine_on=on, status=status.astype(jnp.int32),
+                      battery_current=current, open_circuit_voltage=open_circuit_voltage(ba, state.soc), soc=soc_next, engine_on=on, status=status.astype(jnp.int32),
                       engine_saturated=saturated, regen_curtailed=curtail)
 
 

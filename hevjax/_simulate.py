@@ -1,9 +1,15 @@
-"""The forward simulator: ``lax.scan`` over time, ``vmap`` over cycles.
+"""The forward simulator: ``lax.scan`` over time, ``vmap`` over cycles and sweeps.
 
-Batching lives here and only here: :func:`simulate` maps over the leading
-(cycle) axis of a :class:`~hevjax.CycleBatch`; vehicle parameters and the
-controller are shared (``in_axes=None``). To sweep a controller parameter, ``vmap``
-:func:`simulate` over a controller whose array field carries a leading axis.
+Batching is decided here and only here:
+
+* :func:`simulate` maps over the leading (cycle) axis of a
+  :class:`~hevjax.CycleBatch`; the vehicle and the controller are shared
+  (``in_axes=None``); ``initial_soc`` may be a scalar or one value per cycle.
+* :func:`simulate_sweep` adds a leading sweep axis: every array leaf of the
+  controller carries it (see :func:`stack_controllers`), and the result has
+  shape ``(sweep, cycle)``. One call, one compilation for the whole sweep.
+* :func:`simulate_initial_soc` sweeps the initial SOC instead (the runs the
+  SOC-corrected fuel needs).
 """
 
 from __future__ import annotations
@@ -11,28 +17,43 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._control import AbstractController
 from ._cycles import CycleBatch
+from ._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, dwell_bin, pathway_energies
 from ._params import VehicleParams
 from ._powertrain import PowertrainState, Status, StepResult, cycle_demand, mean_speed, step
 
 
 class Summary(eqx.Module):
-    """Per-cycle totals (leading axis: cycle). Masked (padding) steps count for nothing."""
+    """Per-cycle totals (leading axes: sweep and/or cycle). Masked (padding) steps count for nothing."""
 
     fuel: Float[Array, "..."]  # kg
     distance: Float[Array, "..."]  # m
     duration: Float[Array, "..."]  # s
+    soc_initial: Float[Array, "..."]
     soc_final: Float[Array, "..."]
     soc_min: Float[Array, "..."]
     soc_max: Float[Array, "..."]
     engine_events: Int[Array, "..."]  # engine state changes (the engine starts off)
+    dwell_histogram: Int[Array, "... n_bins"]  # dwell times per bin of DWELL_BIN_EDGES_S
+    short_dwells: Int[Array, "..."]  # dwell times below SHORT_DWELL_S
+    engine_on_time: Float[Array, "..."]  # s
     unmet_steps: Int[Array, "..."]  # steps whose wheel demand was not met
     infeasible_steps: Int[Array, "..."]  # steps whose applied control had any Status bit
     saturated_steps: Int[Array, "..."]  # steps with engine torque saturated
     status: Int[Array, "..."]  # OR of every step's Status bits
+    pathway: dict  # PATHWAY_KEYS -> summed energies, J (see hevjax._metrics)
+
+    @property
+    def dwells(self):
+        return self.dwell_histogram.sum(axis=-1)
+
+    @property
+    def events_per_minute(self):
+        return self.engine_events / (self.duration / 60.0)
 
 
 class Solution(eqx.Module):
@@ -41,19 +62,23 @@ class Solution(eqx.Module):
     mask: Bool[Array, "batch n_steps"]
 
 
-def _simulate_one(params, controller, speed, slope, n_steps, trajectory):
+def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory):
     demand = cycle_demand(params, speed, slope)
     n = speed.shape[0] - 1
     valid = jnp.arange(n) < n_steps
+    dt = params.time_step
+    zero = jnp.zeros_like(params.soc_initial)
     zero_i = jnp.zeros((), jnp.int32)
-    state0 = PowertrainState(soc=params.soc_initial, engine_on=jnp.zeros((), bool))
-    acc0 = dict(fuel=jnp.zeros_like(params.soc_initial), distance=jnp.zeros_like(params.soc_initial),
-                soc_min=params.soc_initial, soc_max=params.soc_initial, events=zero_i, unmet=zero_i,
-                infeasible=zero_i, saturated=zero_i, status=zero_i)
+    soc0 = jnp.asarray(soc0, zero.dtype)
+    state0 = PowertrainState(soc=soc0, engine_on=jnp.zeros((), bool))
+    acc0 = dict(fuel=zero, distance=zero, soc_min=soc0, soc_max=soc0, events=zero_i, last_event=zero_i - 1,
+                dwell=jnp.zeros(len(DWELL_BIN_EDGES_S) - 1, jnp.int32), short=zero_i, on_time=zero,
+                unmet=zero_i, infeasible=zero_i, saturated=zero_i, status=zero_i,
+                pathway={k: zero for k in PATHWAY_KEYS})
 
     def body(carry, x):
         state, cstate, acc = carry
-        d, ok = x
+        d, ok, k = x
         control, cstate_new = controller.step(params, state, cstate, d)
         r = step(params, state, control, d)
         new = PowertrainState(soc=r.soc, engine_on=r.engine_on)
@@ -61,40 +86,127 @@ def _simulate_one(params, controller, speed, slope, n_steps, trajectory):
         state_next = jax.tree_util.tree_map(keep, new, state)
         cstate_next = jax.tree_util.tree_map(keep, cstate_new, cstate)
         oki = ok.astype(jnp.int32)
+        event = ok & (r.engine_on != state.engine_on)
+        dwell_s = (k - acc["last_event"]).astype(zero.dtype) * dt
+        counted = event & (acc["last_event"] >= 0)
+        energies = pathway_energies(params, d, r)
         acc = dict(fuel=acc["fuel"] + jnp.where(ok, r.fuel, 0.0),
-                   distance=acc["distance"] + jnp.where(ok, mean_speed(params, d) * params.time_step, 0.0),
+                   distance=acc["distance"] + jnp.where(ok, mean_speed(params, d) * dt, 0.0),
                    soc_min=jnp.minimum(acc["soc_min"], state_next.soc),
                    soc_max=jnp.maximum(acc["soc_max"], state_next.soc),
-                   events=acc["events"] + oki * (r.engine_on != state.engine_on),
+                   events=acc["events"] + event.astype(jnp.int32),
+                   last_event=jnp.where(event, k, acc["last_event"]),
+                   dwell=acc["dwell"].at[dwell_bin(dwell_s)].add(counted.astype(jnp.int32)),
+                   short=acc["short"] + (counted & (dwell_s < SHORT_DWELL_S)).astype(jnp.int32),
+                   on_time=acc["on_time"] + jnp.where(ok & r.engine_on, dt, 0.0),
                    unmet=acc["unmet"] + oki * ((r.status & Status.DEMAND_UNMET) != 0),
                    infeasible=acc["infeasible"] + oki * (r.status != 0),
                    saturated=acc["saturated"] + oki * r.engine_saturated,
-                   status=acc["status"] | jnp.where(ok, r.status, 0))
+                   status=acc["status"] | jnp.where(ok, r.status, 0),
+                   pathway={key: acc["pathway"][key] + jnp.where(ok, energies[key], 0.0) for key in PATHWAY_KEYS})
         return (state_next, cstate_next, acc), (r if trajectory else None)
 
-    (state, _, acc), traj = jax.lax.scan(body, (state0, controller.init(params), acc0), (demand, valid))
-    summary = Summary(fuel=acc["fuel"], distance=acc["distance"], duration=n_steps * params.time_step,
+    xs = (demand, valid, jnp.arange(n, dtype=jnp.int32))
+    (state, _, acc), traj = jax.lax.scan(body, (state0, controller.init(params), acc0), xs)
+    summary = Summary(fuel=acc["fuel"], distance=acc["distance"], duration=n_steps * dt, soc_initial=soc0,
                       soc_final=state.soc, soc_min=acc["soc_min"], soc_max=acc["soc_max"],
-                      engine_events=acc["events"], unmet_steps=acc["unmet"], infeasible_steps=acc["infeasible"],
-                      saturated_steps=acc["saturated"], status=acc["status"])
+                      engine_events=acc["events"], dwell_histogram=acc["dwell"], short_dwells=acc["short"],
+                      engine_on_time=acc["on_time"], unmet_steps=acc["unmet"], infeasible_steps=acc["infeasible"],
+                      saturated_steps=acc["saturated"], status=acc["status"], pathway=acc["pathway"])
     return summary, traj, valid
+
+
+def _run(params, controller, cycles, trajectory, initial_soc):
+    params = controller.prepare(params)
+    soc0 = params.soc_initial if initial_soc is None else initial_soc
+    soc0 = jnp.broadcast_to(jnp.asarray(soc0, params.soc_initial.dtype), cycles.n_steps.shape)
+    summary, traj, mask = jax.vmap(_simulate_one, in_axes=(None, None, 0, 0, 0, 0, None))(
+        params, controller, cycles.speed, cycles.slope, cycles.n_steps, soc0, trajectory)
+    return Solution(summary=summary, trajectory=traj, mask=mask)
 
 
 @eqx.filter_jit
 def simulate(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
-             trajectory: bool = False) -> Solution:
+             trajectory: bool = False, initial_soc=None) -> Solution:
     """Run ``controller`` on every cycle of ``cycles``; one compilation per shape.
 
     ``trajectory`` (static) also returns every step's :class:`StepResult`, shape
     ``(batch, n_steps)``; by default only the :class:`Summary` is kept.
+    ``initial_soc``: scalar or ``(batch,)``; default ``params.soc_initial``.
     """
-    params = controller.prepare(params)
-    summary, traj, mask = jax.vmap(_simulate_one, in_axes=(None, None, 0, 0, 0, None))(
-        params, controller, cycles.speed, cycles.slope, cycles.n_steps, trajectory)
-    return Solution(summary=summary, trajectory=traj, mask=mask)
+    return _run(params, controller, cycles, trajectory, initial_soc)
+
+
+@eqx.filter_jit
+def simulate_sweep(params: VehicleParams, controllers: AbstractController, cycles: CycleBatch,
+                   initial_soc=None) -> Solution:
+    """Run a batch of controllers (every array leaf with a leading sweep axis) on every cycle.
+
+    Summary leaves get shape ``(sweep, batch)``. Build the batch with :func:`stack_controllers`.
+    """
+    return jax.vmap(lambda c: _run(params, c, cycles, False, initial_soc))(controllers)
+
+
+@eqx.filter_jit
+def simulate_initial_soc(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
+                         initial_socs) -> Solution:
+    """Run ``controller`` from each initial SOC of ``initial_socs`` (shape ``(runs,)``); summaries ``(runs, batch)``."""
+    return jax.vmap(lambda s: _run(params, controller, cycles, False, s))(jnp.asarray(initial_socs))
+
+
+def stack_controllers(controllers: list) -> AbstractController:
+    """One controller whose array leaves stack those of ``controllers`` (same class and structure)."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *controllers)
 
 
 def fuel_l_per_100km(params: VehicleParams, fuel_kg, distance_m):
     """Fuel consumption in l/100 km from fuel mass (kg) and distance (m)."""
     litres = fuel_kg / params.fuel_density * 1e3
     return litres / (distance_m / 1e5)
+
+
+def to_numpy(summary: Summary) -> dict:
+    """Summary leaves as NumPy arrays (host side), ``pathway`` as a dict."""
+    out = {k: np.asarray(v) for k, v in vars(summary).items() if k != "pathway"}
+    out["pathway"] = {k: np.asarray(v) for k, v in summary.pathway.items()}
+    return out
+
+
+def length_buckets(cycles: list, bucket_steps: int = 600) -> list[tuple[np.ndarray, CycleBatch]]:
+    """Group ``cycles`` by length: each group padded to the next multiple of ``bucket_steps`` steps.
+
+    Returns ``[(indices into cycles, CycleBatch), ...]``. Fewer padded steps than one
+    common batch, at the price of one compilation per bucket length (lengths are
+    multiples of ``bucket_steps``, so they recur across cycle sets).
+    """
+    from ._cycles import batch_cycles
+
+    if bucket_steps < 1:
+        raise ValueError(f"bucket_steps = {bucket_steps}; allowed: >= 1")
+    sizes = np.array([c.n_steps for c in cycles])
+    padded = -(-sizes // bucket_steps) * bucket_steps
+    out = []
+    for length in np.unique(padded):
+        idx = np.flatnonzero(padded == length)
+        out.append((idx, batch_cycles([cycles[i] for i in idx], length=int(length) + 1)))
+    return out
+
+
+def simulate_cycles(params: VehicleParams, controller: AbstractController, cycles: list, *,
+                    bucket_steps: int = 600, runner=None, **kwargs) -> Summary:
+    """:func:`simulate` (or ``runner``, e.g. :func:`simulate_initial_soc`) over a list of cycles in
+    length buckets; the summaries are put back in the order of ``cycles`` (cycle axis last)."""
+    runner = simulate if runner is None else runner
+    parts, order = [], []
+    for idx, batch in length_buckets(cycles, bucket_steps):
+        parts.append(runner(params, controller, batch, **kwargs).summary)
+        order.append(idx)
+    inverse = np.argsort(np.concatenate(order))
+    lead = parts[0].fuel.ndim - 1  # sweep axes before the cycle axis
+
+    def merge(*leaves):
+        if leaves[0].ndim > lead and leaves[0].shape[lead] == len(order[0]):
+            return jnp.take(jnp.concatenate(leaves, axis=lead), inverse, axis=lead)
+        return leaves[0]
+
+    return jax.tree_util.tree_map(merge, *parts)

@@ -36,9 +36,10 @@ def test_padded_equals_unpadded_and_batch_equals_loop(params, all_cycles):
     batch = hevjax.simulate(params, hevjax.Thermal(), hevjax.batch_cycles(picks)).summary
     for i, cycle in enumerate(picks):
         alone = hevjax.simulate(params, hevjax.Thermal(), hevjax.batch_cycles([cycle])).summary
-        for name, x in vars(alone).items():
-            np.testing.assert_allclose(np.asarray(getattr(batch, name))[i], np.asarray(x)[0], rtol=1e-12,
-                                       err_msg=f"{cycle.name}.{name}")
+        leaves = jax.tree_util.tree_leaves_with_path(alone)
+        for (path, x), y in zip(leaves, jax.tree_util.tree_leaves(batch)):
+            np.testing.assert_allclose(np.asarray(y)[i], np.asarray(x)[0], rtol=1e-12, atol=1e-300,
+                                       err_msg=f"{cycle.name}{jax.tree_util.keystr(path)}")
 
 
 def test_trajectory_matches_summary(params, wltc):
