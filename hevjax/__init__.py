@@ -60,6 +60,7 @@ from ._simulate import (
     Summary,
     fuel_l_per_100km,
     simulate,
+    simulate_cycles,
     simulate_initial_soc,
     simulate_sweep,
     stack_controllers,

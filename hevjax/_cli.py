@@ -13,63 +13,64 @@ def _enable_x64():
     jax.config.update("jax_enable_x64", True)
 
 
-STRATEGIES = ("thermal",)
+def _run_strategies(args, names, default_cycles):
+    from ._cycles import load_cycles
+    from ._params import load_vehicle
+    from ._study import add_gains, build_strategy, run_strategy
 
-
-def _strategy(name: str):
-    from ._control import Thermal
-
-    if name == "thermal":
-        return Thermal()
-    raise ValueError(f"--strategy {name!r}; allowed: {', '.join(STRATEGIES)}")
+    log = _log(args)
+    params = load_vehicle(args.config)
+    controllers = {n: build_strategy(n, args.strategy_config) for n in names}
+    cycles = load_cycles(args.cycles or default_cycles)
+    steps = sum(c.n_steps for c in cycles)
+    run = list(names)
+    if "thermal" not in run:
+        run.append("thermal")  # the baseline of the gain
+        controllers["thermal"] = build_strategy("thermal")
+    log(f"hevjax: {len(cycles)} cycle(s), {steps} steps; strategies: {', '.join(names)}")
+    results = {}
+    for i, name in enumerate(run):
+        log(f"  [{i + 1}/{len(run)}] {name}: running (compiling on first use) ...")
+        results[name] = run_strategy(params, controllers[name], cycles, name=name)
+        log(f"  [{i + 1}/{len(run)}] {name}: {results[name]['fuel_l_per_100km_corrected']:.3f} l/100 km "
+            f"(corrected) in {results[name]['wall_s']:.1f} s")
+    add_gains(results)
+    return params, cycles, {n: results[n] for n in names}
 
 
 def _simulate(args) -> int:
-    import numpy as np
-
-    from ._cycles import batch_cycles, load_cycles
     from ._io import write_json
-    from ._params import load_vehicle
-    from ._powertrain import Status
-    from ._simulate import fuel_l_per_100km, simulate
+    from ._study import table
 
-    params = load_vehicle(args.config)
-    controller = _strategy(args.strategy)
-    cycles = load_cycles(args.cycles)
-    batch = batch_cycles(cycles)
-    log = _log(args)
-    log(f"hevjax simulate: {args.strategy} on {len(cycles)} cycle(s), {int(batch.n_steps.sum())} steps")
-    t0 = time.perf_counter()
-    sol = simulate(params, controller, batch)
-    s = {k: np.asarray(v) for k, v in vars(sol.summary).items()}
-    elapsed = time.perf_counter() - t0
-    log(f"hevjax simulate: done in {elapsed:.2f} s (compilation included)")
-
-    per_cycle = {}
-    for i, c in enumerate(cycles):
-        minutes = s["duration"][i] / 60.0
-        per_cycle[c.name] = dict(
-            fuel_l_per_100km=float(fuel_l_per_100km(params, s["fuel"][i], s["distance"][i])),
-            distance_km=float(s["distance"][i] / 1e3), duration_s=float(s["duration"][i]),
-            fuel_kg=float(s["fuel"][i]), soc_final=float(s["soc_final"][i]), soc_min=float(s["soc_min"][i]),
-            soc_max=float(s["soc_max"][i]), engine_events=int(s["engine_events"][i]),
-            engine_events_per_min=float(s["engine_events"][i] / minutes) if minutes > 0 else 0.0,
-            unmet_steps=int(s["unmet_steps"][i]), infeasible_steps=int(s["infeasible_steps"][i]),
-            saturated_steps=int(s["saturated_steps"][i]), status=Status.describe(int(s["status"][i])))
-    fuel, dist = float(s["fuel"].sum()), float(s["distance"].sum())
-    result = dict(strategy=args.strategy, vehicle=str(args.config or "scenic (shipped)"),
-                  fuel_l_per_100km=float(fuel_l_per_100km(params, fuel, dist)), distance_km=dist / 1e3,
-                  duration_s=float(s["duration"].sum()), fuel_kg=fuel,
-                  unmet_steps=int(s["unmet_steps"].sum()), per_cycle=per_cycle)
+    _, cycles, results = _run_strategies(args, [args.strategy], "wltc_class3b")
+    result = dict(vehicle=str(args.config or "scenic (shipped)"), **results[args.strategy])
     if args.json:
         write_json(args.json, result)
     if args.json != "-":
-        print(f"{'cycle':28s} {'l/100km':>8s} {'km':>8s} {'s':>6s} {'unmet':>5s}")
-        for name, r in per_cycle.items():
-            print(f"{name:28s} {r['fuel_l_per_100km']:8.3f} {r['distance_km']:8.3f} {r['duration_s']:6.0f} "
-                  f"{r['unmet_steps']:5d}")
-        print(f"{'total':28s} {result['fuel_l_per_100km']:8.3f} {result['distance_km']:8.3f} "
-              f"{result['duration_s']:6.0f} {result['unmet_steps']:5d}")
+        print(f"{'cycle':28s} {'l/100km':>8s} {'corrected':>9s} {'km':>8s} {'s':>6s} {'events/min':>10s} "
+              f"{'final SOC':>9s} {'unmet s':>7s}")
+        for name, r in result["per_cycle"].items():
+            print(f"{name:28s} {r['fuel_l_per_100km']:8.3f} {r['fuel_l_per_100km_corrected']:9.3f} "
+                  f"{r['distance_km']:8.3f} {r['duration_s']:6.0f} {r['engine_events_per_min']:10.2f} "
+                  f"{r['soc_final']:9.3f} {r['unmet_s']:7.0f}")
+        print()
+        print(table(results))
+    return 0
+
+
+def _compare(args) -> int:
+    from ._io import write_json
+    from ._study import strategy_names, table
+
+    names = [n.strip() for n in (args.strategies or ",".join(strategy_names())).split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"--strategies {args.strategies!r}; allowed: a comma list of {', '.join(strategy_names())}")
+    _, cycles, results = _run_strategies(args, names, "random100")
+    if args.json:
+        write_json(args.json, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
+                                   strategies=results))
+    if args.json != "-":
+        print(table(results))
     return 0
 
 
@@ -179,14 +180,27 @@ def _cycles_model(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hevjax", description="Energy management of parallel hybrids, in JAX.")
     sub = parser.add_subparsers(dest="command", required=True)
-    sim = sub.add_parser("simulate", help="simulate a strategy on driving cycles")
-    sim.add_argument("--strategy", default="thermal", choices=STRATEGIES, help="energy-management strategy")
-    sim.add_argument("--cycles", default="wltc_class3b",
-                     help="shipped cycle name, comma-separated list, or CSV path (default: wltc_class3b)")
-    sim.add_argument("--config", default=None, help="vehicle YAML (default: the study's vehicle, configs/scenic.yaml)")
-    sim.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
-    sim.add_argument("--quiet", action="store_true", help="no progress output")
+    from ._study import strategy_names
+
+    def common(p, default_cycles):
+        p.add_argument("--cycles", default=None,
+                       help=f"shipped cycle name, 'random100', a comma list, or CSV paths (default: {default_cycles})")
+        p.add_argument("--config", default=None, help="vehicle YAML (default: the study's vehicle, configs/scenic.yaml)")
+        p.add_argument("--strategy-config", default=None,
+                       help="strategy calibration YAML (default: configs/strategies.yaml, shipped)")
+        p.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
+        p.add_argument("--quiet", action="store_true", help="no progress output")
+
+    sim = sub.add_parser("simulate", help="simulate one strategy on driving cycles")
+    sim.add_argument("--strategy", default="thermal", choices=strategy_names(), help="energy-management strategy")
+    common(sim, "wltc_class3b")
     sim.set_defaults(func=_simulate)
+
+    cmp_ = sub.add_parser("compare", help="the study's comparison: every strategy on random100 (Table 3.1)")
+    cmp_.add_argument("--strategies", default=None,
+                      help=f"comma list (default: {','.join(strategy_names())})")
+    common(cmp_, "random100")
+    cmp_.set_defaults(func=_compare)
 
     cyc = sub.add_parser("cycles", help="driving cycles: list, show, generate, fit the driver model")
     csub = cyc.add_subparsers(dest="cycles_command", required=True)

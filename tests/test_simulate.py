@@ -81,7 +81,7 @@ def test_cli_simulate_json(tmp_path, capsys):
     assert set(data["per_cycle"]) == {"wltc_class3b", "nedc"}
     for r in data["per_cycle"].values():
         assert {"fuel_l_per_100km", "distance_km", "duration_s"} <= set(r)
-    total = sum(r["fuel_kg"] for r in data["per_cycle"].values())
+    total = sum(r["fuel_g"] / 1e3 for r in data["per_cycle"].values())
     dist = sum(r["distance_km"] for r in data["per_cycle"].values())
     assert data["fuel_l_per_100km"] == pytest.approx(total / 0.745 / dist * 100, rel=1e-9)
     assert abs(data["per_cycle"]["wltc_class3b"]["fuel_l_per_100km"] / STUDY_WLTC_THERMAL - 1) <= 0.05

@@ -1,0 +1,127 @@
+"""Running strategies over cycle sets and reducing them to the study's figures (thesis Table 3.1).
+
+Host-side orchestration on top of :mod:`hevjax._simulate`: which strategies
+exist, the extra runs behind the SOC-corrected fuel, and the per-cycle and
+aggregate figures that ``hevjax simulate`` and ``hevjax compare`` print and
+write as JSON.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ._control import AbstractController, Heuristic, Thermal
+from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
+from ._powertrain import Status
+from ._simulate import fuel_l_per_100km, simulate_cycles, simulate_initial_soc, to_numpy
+
+SOC_CORRECTION_OFFSETS = (-0.05, 0.05)  # initial-SOC offsets of the extra runs of the SOC correction
+
+
+def strategy_names() -> tuple[str, ...]:
+    return tuple(_BUILDERS)
+
+
+_BUILDERS = {
+    "thermal": lambda strategy_config: Thermal(),
+    "heuristic": lambda strategy_config: Heuristic.from_config(strategy_config),
+}
+
+
+def build_strategy(name: str, strategy_config=None) -> AbstractController:
+    """The controller named ``name``, calibrated from the strategy config (default: shipped)."""
+    if name not in _BUILDERS:
+        raise ValueError(f"strategy {name!r}; allowed: {', '.join(_BUILDERS)}")
+    return _BUILDERS[name](strategy_config)
+
+
+def _nan_to_none(x):
+    x = float(x)
+    return None if not np.isfinite(x) else x
+
+
+def run_strategy(params, controller: AbstractController, cycles: list, *, name: str = "",
+                 soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200) -> dict:
+    """Simulate ``controller`` on ``cycles`` and reduce to the study's figures (JSON-ready dict).
+
+    Runs the nominal simulation from ``params.soc_initial`` and, for the
+    SOC-corrected fuel, one run per initial-SOC offset (see hevjax._metrics).
+    """
+    t0 = time.perf_counter()
+    x0 = float(params.soc_initial)
+    socs = np.asarray([x0, *(x0 + o for o in soc_offsets)], float)
+    runs = to_numpy(simulate_cycles(params, controller, cycles, bucket_steps=bucket_steps,
+                                    runner=simulate_initial_soc, initial_socs=socs))
+    s = {k: v[0] for k, v in runs.items() if k != "pathway"}
+    s["pathway"] = {k: v[0] for k, v in runs["pathway"].items()}
+    fuel_runs = runs["fuel"]
+    dsoc_runs = runs["soc_final"] - runs["soc_initial"]
+    corrected = soc_corrected_fuel(fuel_runs, dsoc_runs)
+    elapsed = time.perf_counter() - t0
+
+    l100 = lambda f, d: float(fuel_l_per_100km(params, f, d))  # noqa: E731
+    minutes = s["duration"] / 60.0
+    dwells = s["dwell_histogram"].sum(-1)
+    eff = pathway_efficiencies(s["pathway"])
+    per_cycle = {}
+    for i, c in enumerate(cycles):
+        per_cycle[c.name] = dict(
+            fuel_g=float(s["fuel"][i] * 1e3), fuel_l_per_100km=l100(s["fuel"][i], s["distance"][i]),
+            fuel_l_per_100km_corrected=l100(corrected[i], s["distance"][i]),
+            distance_km=float(s["distance"][i] / 1e3), duration_s=float(s["duration"][i]),
+            engine_events=int(s["engine_events"][i]),
+            engine_events_per_min=float(s["engine_events"][i] / minutes[i]) if minutes[i] > 0 else 0.0,
+            soc_final=float(s["soc_final"][i]), soc_min=float(s["soc_min"][i]), soc_max=float(s["soc_max"][i]),
+            dwell_times=int(dwells[i]), short_dwell_times=int(s["short_dwells"][i]),
+            unmet_s=float(s["unmet_steps"][i] * float(params.time_step)),
+            infeasible_steps=int(s["infeasible_steps"][i]), saturated_steps=int(s["saturated_steps"][i]),
+            status=Status.describe(int(s["status"][i])),
+            **{k: _nan_to_none(v[i]) for k, v in eff.items()})
+    total = {k: v.sum() for k, v in s["pathway"].items()}
+    agg = pathway_efficiencies(total)
+    fuel, dist = float(s["fuel"].sum()), float(s["distance"].sum())
+    return dict(
+        strategy=name or type(controller).__name__.lower(), n_cycles=len(cycles),
+        fuel_g=fuel * 1e3, fuel_l_per_100km=l100(fuel, dist),
+        fuel_l_per_100km_corrected=l100(float(corrected.sum()), dist),
+        distance_km=dist / 1e3, duration_s=float(s["duration"].sum()),
+        engine_events_per_min=float(s["engine_events"].sum() / minutes.sum()),
+        final_soc_mean=float(s["soc_final"].mean()), final_soc_min=float(s["soc_final"].min()),
+        soc_min=float(s["soc_min"].min()), soc_max=float(s["soc_max"].max()),
+        dwell_times=int(dwells.sum()), short_dwell_share=float(s["short_dwells"].sum() / max(dwells.sum(), 1)),
+        short_dwell_threshold_s=SHORT_DWELL_S,
+        dwell_histogram=s["dwell_histogram"].sum(0).tolist(),
+        unmet_s=float(s["unmet_steps"].sum() * float(params.time_step)),
+        **{k: _nan_to_none(v) for k, v in agg.items()},
+        soc_correction_initial_socs=socs.tolist(),
+        wall_s=elapsed, per_cycle=per_cycle)
+
+
+def add_gains(results: dict, baseline: str = "thermal") -> None:
+    """``gain_vs_thermal_pct`` on every strategy (from the SOC-corrected fuel), in place."""
+    base = results.get(baseline)
+    for r in results.values():
+        r["gain_vs_thermal_pct"] = (None if base is None else
+                                    100.0 * (1.0 - r["fuel_l_per_100km_corrected"] / base["fuel_l_per_100km_corrected"]))
+        for name, c in r["per_cycle"].items():
+            b = None if base is None else base["per_cycle"].get(name)
+            c["gain_vs_thermal_pct"] = (None if b is None else
+                                        100.0 * (1.0 - c["fuel_l_per_100km_corrected"] / b["fuel_l_per_100km_corrected"]))
+
+
+def table(results: dict) -> str:
+    """The study's Table 3.1 columns (and the pathway figures of Table 3.2) as text."""
+    def pct(x):
+        return "     -" if x is None else f"{100 * x:6.1f}"
+
+    lines = [f"{'strategy':12s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} {'final SOC %':>11s} "
+             f"{'gain %':>7s} {'eta_pt %':>8s} {'Z_dir %':>7s} {'dwell<20s %':>11s} {'unmet s':>7s}"]
+    for name, r in results.items():
+        gain = r.get("gain_vs_thermal_pct")
+        lines.append(f"{name:12s} {r['fuel_l_per_100km']:8.3f} {r['fuel_l_per_100km_corrected']:9.3f} "
+                     f"{r['engine_events_per_min']:10.2f} {100 * r['final_soc_mean']:11.2f} "
+                     f"{'      -' if gain is None else f'{gain:7.1f}'} {pct(r['eta_powertrain'])}  "
+                     f"{pct(r['z_direct'])} {100 * r['short_dwell_share']:11.1f} {r['unmet_s']:7.0f}")
+    return "\n".join(lines)

@@ -1,0 +1,215 @@
+"""The study's metrics on hand-built traces, the heuristic strategy, sweeps and `hevjax compare`."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import hevjax
+from hevjax._cli import main
+from hevjax._metrics import DWELL_BIN_EDGES_S, dwell_times, pathway_efficiencies, soc_corrected_fuel
+
+
+class Scripted(hevjax.AbstractController):
+    """Test controller: engine state and torque from a fixed schedule (state: the step counter)."""
+
+    engine_on: jax.Array
+    engine_torque: jax.Array
+
+    def init(self, params):
+        return jnp.zeros((), jnp.int32)
+
+    def step(self, params, state, k, demand):
+        return hevjax.Control(engine_on=self.engine_on[k], engine_torque=self.engine_torque[k]), k + 1
+
+
+def _cruise(n_steps, speed=15.0):
+    v = np.full(n_steps + 1, speed)
+    return hevjax.Cycle("cruise", v, np.zeros_like(v))
+
+
+def _schedule(on):
+    on = np.asarray(on, bool)
+    return Scripted(engine_on=jnp.asarray(on), engine_torque=jnp.where(jnp.asarray(on), 60.0, 0.0))
+
+
+def test_events_and_dwell_times(params):
+    # off 5, on 12, off 30, on 3, off 25 (s): events at 5, 17, 47, 50 -> dwell 12, 30, 3
+    on = np.r_[np.zeros(5), np.ones(12), np.zeros(30), np.ones(3), np.zeros(25)]
+    sol = hevjax.simulate(params, _schedule(on), hevjax.batch_cycles([_cruise(on.size)]), trajectory=True)
+    s = sol.summary
+    assert int(s.engine_events[0]) == 4
+    assert int(s.dwells[0]) == 3 and int(s.short_dwells[0]) == 2
+    expected = np.histogram([12, 30, 3], bins=DWELL_BIN_EDGES_S)[0]
+    np.testing.assert_array_equal(np.asarray(s.dwell_histogram[0]), expected)
+    np.testing.assert_array_equal(dwell_times(sol.trajectory.engine_on[0], sol.mask[0]), [12, 30, 3])
+    assert float(s.engine_on_time[0]) == 15.0
+    assert float(s.events_per_minute[0]) == pytest.approx(4 / (on.size / 60))
+
+
+@given(runs=st.lists(st.integers(1, 40), min_size=1, max_size=12))
+def test_dwell_times_property(runs):
+    on = np.concatenate([np.full(n, i % 2 == 1) for i, n in enumerate([3] + runs)])
+    # events at every run boundary; dwell times are the interior runs
+    np.testing.assert_array_equal(dwell_times(on), runs[:-1])
+
+
+@given(f0=st.floats(0.1, 5.0), slope=st.floats(-50.0, 50.0),
+       deltas=st.lists(st.floats(-0.2, 0.2), min_size=2, max_size=5, unique=True))
+def test_soc_correction_exact_on_linear_relation(f0, slope, deltas):
+    d = np.asarray(deltas)
+    if np.ptp(d) < 1e-3:
+        return
+    fuel = f0 + slope * d
+    assert soc_corrected_fuel(fuel[:, None], d[:, None])[0] == pytest.approx(f0, rel=1e-9, abs=1e-12)
+
+
+def test_soc_correction_without_soc_change_is_the_mean():
+    assert soc_corrected_fuel(np.array([[2.0], [2.0]]), np.zeros((2, 1)))[0] == 2.0
+
+
+@pytest.fixture(scope="module")
+def some_cycles():
+    return hevjax.load_cycles("wltc_class3b,artemis_urban,us06")
+
+
+def test_pathway_sum_rules_thermal(params, some_cycles):
+    sol = hevjax.simulate(params, hevjax.Thermal(), hevjax.batch_cycles(some_cycles), trajectory=True)
+    s, t, mask = sol.summary, sol.trajectory, np.asarray(sol.mask)
+    p = {k: np.asarray(v) for k, v in s.pathway.items()}
+    e_fuel = np.asarray(s.fuel) * float(params.fuel_lhv)
+    np.testing.assert_allclose(p["direct_in"] + p["recharge_in"], e_fuel, rtol=1e-12)
+    eff = pathway_efficiencies(p)
+    np.testing.assert_allclose(eff["z_direct"], 1.0)
+    np.testing.assert_allclose(eff["eta_powertrain"], eff["eta_direct"])
+    # direct-pathway output = engine energy at the wheels = positive traction energy met by the engine
+    wheel = np.where(mask & (np.asarray(t.wheel_torque) > 0) & ((np.asarray(t.status) & 1) == 0),
+                     np.asarray(t.wheel_torque * t.wheel_speed), 0.0).sum(1) * float(params.time_step)
+    out = p["direct_in"] - p["direct_lost"]
+    unmet = np.asarray(s.unmet_steps) > 0
+    np.testing.assert_allclose(out[~unmet], wheel[~unmet], rtol=1e-9)
+    assert np.all((eff["eta_direct"] > 0.15) & (eff["eta_direct"] < 0.4))
+
+
+def test_pathway_sum_rules_hybrid(params, some_cycles):
+    s = hevjax.simulate(params, hevjax.Heuristic.from_config(), hevjax.batch_cycles(some_cycles)).summary
+    p = {k: np.asarray(v) for k, v in s.pathway.items()}
+    np.testing.assert_allclose(p["direct_in"] + p["recharge_in"], np.asarray(s.fuel) * float(params.fuel_lhv),
+                               rtol=1e-12)
+    eff = pathway_efficiencies(p)
+    for k in ("eta_direct", "eta_recharge", "eta_discharge", "eta_indirect", "z_direct", "eta_powertrain"):
+        assert np.all((eff[k] > 0) & (eff[k] < 1)), k
+    np.testing.assert_allclose(eff["eta_indirect"], eff["eta_recharge"] * eff["eta_discharge"])
+    z = eff["z_direct"]
+    np.testing.assert_allclose(eff["eta_powertrain"], eff["eta_direct"] * z + eff["eta_indirect"] * (1 - z))
+    assert np.all(eff["eta_indirect"] < eff["eta_direct"])
+    for k in p:
+        assert np.all(p[k] >= 0), k
+
+
+def test_heuristic_padded_equals_unpadded(params, some_cycles):
+    h = hevjax.Heuristic.from_config()
+    together = hevjax.simulate(params, h, hevjax.batch_cycles(some_cycles)).summary
+    for i, cycle in enumerate(some_cycles):
+        alone = hevjax.simulate(params, h, hevjax.batch_cycles([cycle])).summary
+        for x, y in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(together)):
+            np.testing.assert_allclose(np.asarray(y)[i], np.asarray(x)[0], rtol=1e-9, atol=1e-300)
+
+
+def test_length_buckets_equal_one_batch(params, some_cycles):
+    h = hevjax.Heuristic.from_config()
+    one = hevjax.simulate(params, h, hevjax.batch_cycles(some_cycles)).summary
+    buckets = hevjax.simulate_cycles(params, h, some_cycles, bucket_steps=300)
+    for x, y in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(buckets)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-9, atol=1e-300)
+
+
+TRACES = []
+
+
+class CountingHeuristic(hevjax.Heuristic):
+    def step(self, params, state, controller_state, demand):
+        TRACES.append(1)
+        return super().step(params, state, controller_state, demand)
+
+
+def _heuristics(values):
+    base = hevjax.Heuristic.from_config()
+    return [CountingHeuristic(soc_low=jnp.asarray(v), soc_high=base.soc_high, engine_min_power=base.engine_min_power,
+                              acceleration_max=base.acceleration_max, charge_power_max=base.charge_power_max,
+                              discharge_power_max=base.discharge_power_max, candidates=base.candidates)
+            for v in values]
+
+
+def test_sweep_of_16_traces_once_and_equals_single_runs(params):
+    cycles = hevjax.batch_cycles(hevjax.load_cycles("nedc,udds"))
+    values = np.linspace(0.35, 0.5, 16)
+    TRACES.clear()
+    sweep = hevjax.simulate_sweep(params, hevjax.stack_controllers(_heuristics(values)), cycles).summary
+    assert len(TRACES) == 1
+    assert sweep.fuel.shape == (16, 2)
+    hevjax.simulate_sweep(params, hevjax.stack_controllers(_heuristics(values + 0.01)), cycles)
+    assert len(TRACES) == 1  # new values, same shapes: no retrace
+    single = hevjax.simulate(params, _heuristics([values[5]])[0], cycles).summary
+    np.testing.assert_allclose(np.asarray(sweep.fuel[5]), np.asarray(single.fuel), rtol=1e-12)
+
+
+def test_heuristic_keeps_soc_window_on_random100(params):
+    cycles = hevjax.batch_cycles(hevjax.load_random100())
+    s = hevjax.simulate(params, hevjax.Heuristic.from_config(), cycles).summary
+    assert float(s.soc_min.min()) >= 0.30 and float(s.soc_max.max()) <= 0.70
+    assert int(s.infeasible_steps.sum()) == 0 and int(s.unmet_steps.sum()) == 0
+    fuel = float(hevjax.fuel_l_per_100km(params, s.fuel.sum(), s.distance.sum()))
+    thermal = hevjax.simulate(params, hevjax.Thermal(), cycles).summary
+    assert fuel < 0.9 * float(hevjax.fuel_l_per_100km(params, thermal.fuel.sum(), thermal.distance.sum()))
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda h: h.update(soc_low=0.7), r"heuristic.soc_low = 0.7: must be < heuristic.soc_high = 0.55"),
+    (lambda h: h.update(candidates=0), r"heuristic.candidates = 0: out of range; must be > 0"),
+    (lambda h: h.pop("soc_high"), r"heuristic.soc_high: missing key"),
+    (lambda h: h.update(gain=1), r"heuristic.gain: unknown key"),
+])
+def test_bad_strategy_config(mutate, message):
+    import yaml
+
+    raw = yaml.safe_load(hevjax._config.default_strategies_path().read_text())
+    mutate(raw["heuristic"])
+    with pytest.raises(ValueError, match=message):
+        hevjax.load_strategy_config(raw)
+
+
+def test_cli_compare_json(tmp_path, capsys):
+    out = tmp_path / "cmp.json"
+    assert main(["compare", "--cycles", "nedc,artemis_urban", "--json", str(out), "--quiet"]) == 0
+    data = json.loads(out.read_text())
+    keys = {"fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
+            "final_soc_min", "soc_min", "soc_max", "gain_vs_thermal_pct", "per_cycle"}
+    assert set(data["strategies"]) == {"thermal", "heuristic"}
+    for r in data["strategies"].values():
+        assert keys <= set(r) and set(r["per_cycle"]) == {"nedc", "artemis_urban"}
+    assert data["strategies"]["thermal"]["gain_vs_thermal_pct"] == 0.0
+    assert data["strategies"]["heuristic"]["gain_vs_thermal_pct"] > 5
+    printed = capsys.readouterr().out
+    assert "corrected" in printed and "heuristic" in printed
+
+
+def test_cli_simulate_heuristic_json(tmp_path):
+    out = tmp_path / "h.json"
+    assert main(["simulate", "--strategy", "heuristic", "--cycles", "nedc", "--json", str(out), "--quiet"]) == 0
+    r = json.loads(out.read_text())
+    for key in ("fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
+                "final_soc_min", "soc_min", "soc_max", "gain_vs_thermal_pct", "per_cycle", "distance_km",
+                "duration_s"):
+        assert key in r, key
+
+
+@pytest.mark.slow
+def test_cli_compare_default(capsys):
+    assert main(["compare", "--quiet"]) == 0
+    assert "heuristic" in capsys.readouterr().out
