@@ -93,7 +93,7 @@ class Heuristic(AbstractController):
     acceleration_max: Float[Array, ""]  # m/s^2
     charge_power_max: Float[Array, ""]  # W
     discharge_power_max: Float[Array, ""]  # W
-    candidates: int = eqx.field(static=True, default=24)
+    candidates: int = eqx.field(static=True, default=16)
 
     @classmethod
     def from_config(cls, source=None) -> "Heuristic":

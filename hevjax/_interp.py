@@ -9,10 +9,14 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
+_COMPARE_ALL_MAX = 64
+
+
 def _bracket(x, xp):
     """Index ``i`` and weight ``w`` with ``x ~ (1-w)*xp[i] + w*xp[i+1]``, clamped."""
     n = xp.shape[0]
-    i = jnp.clip(jnp.searchsorted(xp, x, side="right") - 1, 0, n - 2)
+    method = "compare_all" if n <= _COMPARE_ALL_MAX else "scan"  # faster for short axes on CPU
+    i = jnp.clip(jnp.searchsorted(xp, x, side="right", method=method) - 1, 0, n - 2)
     x0 = xp[i]
     x1 = xp[i + 1]
     w = jnp.clip((x - x0) / (x1 - x0), 0.0, 1.0)

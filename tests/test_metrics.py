@@ -184,6 +184,13 @@ def test_bad_strategy_config(mutate, message):
         hevjax.load_strategy_config(raw)
 
 
+def test_shipped_strategy_config_identical_to_configs_dir():
+    import pathlib
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    assert hevjax._config.default_strategies_path().read_bytes() == (repo / "configs" / "strategies.yaml").read_bytes()
+
+
 def test_cli_compare_json(tmp_path, capsys):
     out = tmp_path / "cmp.json"
     assert main(["compare", "--cycles", "nedc,artemis_urban", "--json", str(out), "--quiet"]) == 0

@@ -6,6 +6,9 @@ import re
 
 def test_readme_library_example_runs(capsys):
     text = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = re.search(r"## Library\s+```python\n(.*?)```", text, re.S).group(1)
-    exec(compile(block, "<README example>", "exec"), {})
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert len(blocks) >= 2
+    namespace = {}
+    for block in blocks:  # in order, one namespace, as a reader would paste them
+        exec(compile(block, "<README example>", "exec"), namespace)
     assert capsys.readouterr().out.strip()

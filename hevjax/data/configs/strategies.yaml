@@ -6,4 +6,4 @@ heuristic:                         # rule-based strategy, thesis Figure 2.3
   acceleration_max_m_s2: 2.0       # a_max: full engine power at or above this acceleration
   battery_charge_power_max_kw: 15.0
   battery_discharge_power_max_kw: 15.0
-  candidates: 24                   # engine-torque candidates per step
+  candidates: 16                   # engine-torque candidates per step (plus the rule target and engine off)

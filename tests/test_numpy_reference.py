@@ -1,0 +1,33 @@
+"""The JAX model against an independent plain-NumPy transcription (experiments/numpy_heuristic.py)."""
+
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+import hevjax
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+from numpy_heuristic import NumpyModel, heuristic_cycle, thermal_cycle  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def cycles():
+    return hevjax.load_cycles("nedc,artemis_urban,random100_003")
+
+
+def test_heuristic_equals_numpy_loop(params, cycles):
+    h = hevjax.Heuristic.from_config()
+    s = hevjax.simulate(params, h, hevjax.batch_cycles(cycles)).summary
+    model = NumpyModel(params)
+    for i, c in enumerate(cycles):
+        fuel, soc = heuristic_cycle(model, h, c.speed)
+        assert float(s.fuel[i]) == pytest.approx(fuel, rel=1e-9)
+        assert float(s.soc_final[i]) == pytest.approx(soc, rel=1e-9)
+
+
+def test_thermal_equals_numpy_loop(params, cycles):
+    s = hevjax.simulate(params, hevjax.Thermal(), hevjax.batch_cycles(cycles)).summary
+    model = NumpyModel(params)
+    np.testing.assert_allclose(np.asarray(s.fuel), [thermal_cycle(model, c.speed) for c in cycles], rtol=1e-9)
