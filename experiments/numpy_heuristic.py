@@ -195,3 +195,29 @@ def thermal_cycle(model, speed):
         return fuel
     finally:
         model.m_tmax, model.m_tmin, model.m_pmax = saved
+
+
+def dp_cycle(model, speed, n_soc=401, n_torques=41, tol=0.002, soc_target=0.5):
+    """Plain NumPy DP (backward recursion over a SOC grid, same controls and boundary rule as hevjax)."""
+    v, a, torque, wheel_speed, gears = model.demand(speed)
+    grid = np.linspace(model.soc_lo, model.soc_hi, n_soc)
+    eps = 1e-9
+    j = np.where((grid >= soc_target - tol - eps) & (grid <= soc_target + tol + eps), 0.0, np.inf)
+    for k in range(v.size - 1, -1, -1):
+        g = gears[k]
+        gi = min(max(g, 1), model.ig.size) - 1
+        w = max(wheel_speed[k] * model.ig[gi] * model.idiff, model.idle)
+        on = np.concatenate([[False], np.ones(n_torques, bool)])
+        t = np.concatenate([[0.0], np.linspace(0.0, 1.0, n_torques) * model.engine_tmax(w)])
+        fuel, _, soc_next, feasible, _ = model.step(grid[:, None], on[None, :], t[None, :], torque[k],
+                                                    wheel_speed[k], g)
+        fuel = np.broadcast_to(fuel, soc_next.shape)
+        i = np.clip(np.searchsorted(grid, soc_next, side="right") - 1, 0, n_soc - 2)
+        wgt = np.clip((soc_next - grid[i]) / (grid[i + 1] - grid[i]), 0, 1)
+        j0, j1 = j[i], j[i + 1]
+        bad = ((~np.isfinite(j0)) & (wgt < 1)) | ((~np.isfinite(j1)) & (wgt > 0)) | (soc_next < grid[0]) | \
+            (soc_next > grid[-1])
+        future = np.where(bad, np.inf, np.where(np.isfinite(j0), j0, 0) * (1 - wgt) + np.where(np.isfinite(j1), j1, 0) * wgt)
+        q = np.where(feasible, fuel + future, np.inf)
+        j = q.min(axis=1)
+    return float(np.interp(0.5, grid, j))

@@ -5,6 +5,7 @@ The public API is re-exported here from private modules.
 
 from ._config import VehicleSpec, default_config_path, load_config, load_strategy_config
 from ._control import AbstractController, Heuristic, Thermal
+from ._optimal import PMP, Replay, dp_solve_cycles, equivalence_factor, pmp_solve
 from ._cycles import (
     Cycle,
     CycleBatch,
@@ -62,6 +63,7 @@ from ._simulate import (
     simulate,
     simulate_cycles,
     simulate_initial_soc,
+    simulate_per_cycle,
     simulate_sweep,
     stack_controllers,
     to_numpy,

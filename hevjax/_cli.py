@@ -18,20 +18,33 @@ def _run_strategies(args, names, default_cycles):
     from ._params import load_vehicle
     from ._study import add_gains, build_strategy, run_strategy
 
+    import time
+
+    from ._study import strategy_names
+
     log = _log(args)
+    bad = [n for n in names if n not in strategy_names()]
+    if bad:
+        raise ValueError(f"strategy {bad[0]!r}; allowed: {', '.join(strategy_names())}")
     params = load_vehicle(args.config)
-    controllers = {n: build_strategy(n, args.strategy_config) for n in names}
     cycles = load_cycles(args.cycles or default_cycles)
     steps = sum(c.n_steps for c in cycles)
     run = list(names)
     if "thermal" not in run:
         run.append("thermal")  # the baseline of the gain
-        controllers["thermal"] = build_strategy("thermal")
     log(f"hevjax: {len(cycles)} cycle(s), {steps} steps; strategies: {', '.join(names)}")
     results = {}
     for i, name in enumerate(run):
-        log(f"  [{i + 1}/{len(run)}] {name}: running (compiling on first use) ...")
-        results[name] = run_strategy(params, controllers[name], cycles, name=name)
+        tag = f"  [{i + 1}/{len(run)}] {name}"
+        t0 = time.perf_counter()
+        if name in ("pmp", "dp"):
+            log(f"{tag}: solving off-line (compiling on first use) ...")
+        ctrl, per_cycle, info = build_strategy(
+            name, params, cycles, args.strategy_config,
+            progress=lambda *a, tag=tag: log(f"{tag}: ... {'/'.join(str(x) for x in a)}"))
+        log(f"{tag}: simulating ...")
+        results[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
+        results[name]["wall_s"] = time.perf_counter() - t0
         log(f"  [{i + 1}/{len(run)}] {name}: {results[name]['fuel_l_per_100km_corrected']:.3f} l/100 km "
             f"(corrected) in {results[name]['wall_s']:.1f} s")
     add_gains(results)
@@ -62,7 +75,9 @@ def _compare(args) -> int:
     from ._io import write_json
     from ._study import strategy_names, table
 
-    names = [n.strip() for n in (args.strategies or ",".join(strategy_names())).split(",") if n.strip()]
+    from ._study import DEFAULT_COMPARE
+
+    names = [n.strip() for n in (args.strategies or ",".join(DEFAULT_COMPARE)).split(",") if n.strip()]
     if not names:
         raise ValueError(f"--strategies {args.strategies!r}; allowed: a comma list of {', '.join(strategy_names())}")
     _, cycles, results = _run_strategies(args, names, "random100")
@@ -198,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cmp_ = sub.add_parser("compare", help="the study's comparison: every strategy on random100 (Table 3.1)")
     cmp_.add_argument("--strategies", default=None,
-                      help=f"comma list (default: {','.join(strategy_names())})")
+                      help="comma list of " + ", ".join(strategy_names()) + " (default: thermal,heuristic,pmp)")
     common(cmp_, "random100")
     cmp_.set_defaults(func=_compare)
 

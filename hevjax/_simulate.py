@@ -116,11 +116,11 @@ def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory):
     return summary, traj, valid
 
 
-def _run(params, controller, cycles, trajectory, initial_soc):
+def _run(params, controller, cycles, trajectory, initial_soc, per_cycle=False):
     params = controller.prepare(params)
     soc0 = params.soc_initial if initial_soc is None else initial_soc
     soc0 = jnp.broadcast_to(jnp.asarray(soc0, params.soc_initial.dtype), cycles.n_steps.shape)
-    summary, traj, mask = jax.vmap(_simulate_one, in_axes=(None, None, 0, 0, 0, 0, None))(
+    summary, traj, mask = jax.vmap(_simulate_one, in_axes=(None, 0 if per_cycle else None, 0, 0, 0, 0, None))(
         params, controller, cycles.speed, cycles.slope, cycles.n_steps, soc0, trajectory)
     return Solution(summary=summary, trajectory=traj, mask=mask)
 
@@ -138,6 +138,14 @@ def simulate(params: VehicleParams, controller: AbstractController, cycles: Cycl
 
 
 @eqx.filter_jit
+def simulate_per_cycle(params: VehicleParams, controllers: AbstractController, cycles: CycleBatch,
+                       trajectory: bool = False, initial_soc=None) -> Solution:
+    """Like :func:`simulate`, with one controller per cycle: every array leaf of ``controllers``
+    carries the cycle axis (a co-state per cycle, a replayed control sequence per cycle)."""
+    return _run(params, controllers, cycles, trajectory, initial_soc, per_cycle=True)
+
+
+@eqx.filter_jit
 def simulate_sweep(params: VehicleParams, controllers: AbstractController, cycles: CycleBatch,
                    initial_soc=None) -> Solution:
     """Run a batch of controllers (every array leaf with a leading sweep axis) on every cycle.
@@ -149,9 +157,11 @@ def simulate_sweep(params: VehicleParams, controllers: AbstractController, cycle
 
 @eqx.filter_jit
 def simulate_initial_soc(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
-                         initial_socs) -> Solution:
-    """Run ``controller`` from each initial SOC of ``initial_socs`` (shape ``(runs,)``); summaries ``(runs, batch)``."""
-    return jax.vmap(lambda s: _run(params, controller, cycles, False, s))(jnp.asarray(initial_socs))
+                         initial_socs, per_cycle: bool = False) -> Solution:
+    """Run ``controller`` from each initial SOC of ``initial_socs`` (shape ``(runs,)``); summaries ``(runs, batch)``.
+
+    ``per_cycle`` (static): the controller carries one set of parameters per cycle (leading axis)."""
+    return jax.vmap(lambda s: _run(params, controller, cycles, False, s, per_cycle))(jnp.asarray(initial_socs))
 
 
 def stack_controllers(controllers: list) -> AbstractController:
@@ -193,13 +203,20 @@ def length_buckets(cycles: list, bucket_steps: int = 600) -> list[tuple[np.ndarr
 
 
 def simulate_cycles(params: VehicleParams, controller: AbstractController, cycles: list, *,
-                    bucket_steps: int = 600, runner=None, **kwargs) -> Summary:
+                    bucket_steps: int = 600, runner=None, per_cycle: bool = False, **kwargs) -> Summary:
     """:func:`simulate` (or ``runner``, e.g. :func:`simulate_initial_soc`) over a list of cycles in
-    length buckets; the summaries are put back in the order of ``cycles`` (cycle axis last)."""
-    runner = simulate if runner is None else runner
+    length buckets; the summaries are put back in the order of ``cycles`` (cycle axis last).
+
+    ``per_cycle``: the controller's array leaves carry the cycle axis (in the order of ``cycles``);
+    each bucket gets its slice."""
+    if runner is None:
+        runner = simulate_per_cycle if per_cycle else simulate
+    elif per_cycle:
+        kwargs["per_cycle"] = True
     parts, order = [], []
     for idx, batch in length_buckets(cycles, bucket_steps):
-        parts.append(runner(params, controller, batch, **kwargs).summary)
+        ctrl = (jax.tree_util.tree_map(lambda x: x[jnp.asarray(idx)], controller) if per_cycle else controller)
+        parts.append(runner(params, ctrl, batch, **kwargs).summary)
         order.append(idx)
     inverse = np.argsort(np.concatenate(order))
     lead = parts[0].fuel.ndim - 1  # sweep axes before the cycle axis

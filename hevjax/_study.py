@@ -12,7 +12,10 @@ import time
 
 import numpy as np
 
+import jax.numpy as jnp
+
 from ._control import AbstractController, Heuristic, Thermal
+from ._optimal import PMP, Replay, dp_solve_cycles, pmp_solve
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
 from ._simulate import fuel_l_per_100km, simulate_cycles, simulate_initial_soc, to_numpy
@@ -20,21 +23,50 @@ from ._simulate import fuel_l_per_100km, simulate_cycles, simulate_initial_soc, 
 SOC_CORRECTION_OFFSETS = (-0.05, 0.05)  # initial-SOC offsets of the extra runs of the SOC correction
 
 
+DEFAULT_COMPARE = ("thermal", "heuristic", "pmp")  # DP on request (--strategies ...,dp)
+
+
 def strategy_names() -> tuple[str, ...]:
     return tuple(_BUILDERS)
 
 
+def _pmp(params, cycles, strategy_config, progress):
+    r = pmp_solve(params, cycles, progress=progress)
+    info = dict(costate=r["costate"].tolist(), equivalence_factor=r["equivalence_factor"].tolist(),
+                reachable=r["reachable"].tolist(), converged=r["converged"].tolist(),
+                unreachable_cycles=[c.name for c, ok in zip(cycles, r["reachable"]) if not ok])
+    return PMP(costate=jnp.asarray(r["costate"])), True, info
+
+
+def _dp(params, cycles, strategy_config, progress):
+    r = dp_solve_cycles(params, cycles, progress=progress)
+    longest = max(c.n_steps for c in cycles)
+    choice = np.zeros((len(cycles), longest), np.int32)
+    for i, ch in enumerate(r["choice"]):
+        choice[i, : ch.size] = ch
+    info = dict(dp_fuel_g=(r["fuel"] * 1e3).tolist(), feasible=r["feasible"].tolist(),
+                infeasible_cycles=[c.name for c, ok in zip(cycles, r["feasible"]) if not ok])
+    return Replay(choice=jnp.asarray(choice)), True, info
+
+
 _BUILDERS = {
-    "thermal": lambda strategy_config: Thermal(),
-    "heuristic": lambda strategy_config: Heuristic.from_config(strategy_config),
+    "thermal": lambda params, cycles, cfg, progress: (Thermal(), False, {}),
+    "heuristic": lambda params, cycles, cfg, progress: (Heuristic.from_config(cfg), False, {}),
+    "pmp": _pmp,
+    "dp": _dp,
 }
 
 
-def build_strategy(name: str, strategy_config=None) -> AbstractController:
-    """The controller named ``name``, calibrated from the strategy config (default: shipped)."""
+def build_strategy(name: str, params, cycles, strategy_config=None, progress=None):
+    """``(controller, per_cycle, info)`` for the strategy ``name`` on ``cycles``.
+
+    On-line strategies are calibrated from the strategy config (default: shipped);
+    the off-line ones (``pmp``, ``dp``) are solved on the cycles first and come
+    back as per-cycle controllers.
+    """
     if name not in _BUILDERS:
         raise ValueError(f"strategy {name!r}; allowed: {', '.join(_BUILDERS)}")
-    return _BUILDERS[name](strategy_config)
+    return _BUILDERS[name](params, cycles, strategy_config, progress)
 
 
 def _nan_to_none(x):
@@ -43,7 +75,8 @@ def _nan_to_none(x):
 
 
 def run_strategy(params, controller: AbstractController, cycles: list, *, name: str = "",
-                 soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200) -> dict:
+                 soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200, per_cycle: bool = False,
+                 info: dict | None = None) -> dict:
     """Simulate ``controller`` on ``cycles`` and reduce to the study's figures (JSON-ready dict).
 
     Runs the nominal simulation from ``params.soc_initial`` and, for the
@@ -53,7 +86,7 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
     x0 = float(params.soc_initial)
     socs = np.asarray([x0, *(x0 + o for o in soc_offsets)], float)
     runs = to_numpy(simulate_cycles(params, controller, cycles, bucket_steps=bucket_steps,
-                                    runner=simulate_initial_soc, initial_socs=socs))
+                                    runner=simulate_initial_soc, initial_socs=socs, per_cycle=per_cycle))
     s = {k: v[0] for k, v in runs.items() if k != "pathway"}
     s["pathway"] = {k: v[0] for k, v in runs["pathway"].items()}
     fuel_runs = runs["fuel"]
@@ -65,9 +98,9 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
     minutes = s["duration"] / 60.0
     dwells = s["dwell_histogram"].sum(-1)
     eff = pathway_efficiencies(s["pathway"])
-    per_cycle = {}
+    rows = {}
     for i, c in enumerate(cycles):
-        per_cycle[c.name] = dict(
+        rows[c.name] = dict(
             fuel_g=float(s["fuel"][i] * 1e3), fuel_l_per_100km=l100(s["fuel"][i], s["distance"][i]),
             fuel_l_per_100km_corrected=l100(corrected[i], s["distance"][i]),
             distance_km=float(s["distance"][i] / 1e3), duration_s=float(s["duration"][i]),
@@ -96,7 +129,7 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
         unmet_s=float(s["unmet_steps"].sum() * float(params.time_step)),
         **{k: _nan_to_none(v) for k, v in agg.items()},
         soc_correction_initial_socs=socs.tolist(),
-        wall_s=elapsed, per_cycle=per_cycle)
+        wall_s=elapsed, **(info or {}), per_cycle=rows)
 
 
 def add_gains(results: dict, baseline: str = "thermal") -> None:

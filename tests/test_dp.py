@@ -142,3 +142,17 @@ def test_mask_makes_padding_the_identity():
     padded = dp.dp_solve(model, (grid,), controls, jnp.concatenate([e, jnp.zeros(4)]), target, jnp.array([1.5]),
                          mask=jnp.arange(7) < 3)
     assert float(padded.total_cost) == pytest.approx(float(short.total_cost), rel=1e-12)
+
+
+def test_documented_examples_run():
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+    from dp_examples import reservoir, simple_hev
+
+    r = reservoir()
+    assert bool(r.feasible) and 5.0 <= float(r.states[-1, 0]) <= 10.0
+    hev, engine_only = simple_hev()
+    assert bool(hev.feasible) and float(hev.total_cost) < engine_only
+    assert 0.49 <= float(hev.states[-1, 0]) <= 0.51

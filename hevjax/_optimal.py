@@ -1,0 +1,222 @@
+"""The optimal benchmarks on hevjax's vehicle: DP (thesis 2.26-2.33) and PMP (2.20-2.25).
+
+Both choose, at every step, among the same controls: engine off, or engine on
+at ``n_torques`` torques evenly spaced on ``[0, T_max]`` at the step's engine
+speed (:func:`hevjax.engine_candidates`), evaluated by the one powertrain step.
+A control is admissible when the step reports no Status bit; where no control
+can meet the wheel demand at all (engine and motor at their limits), the
+full-torque controls are admitted with the demand unmet (counted, as for every
+strategy).
+
+DP: state SOC on a grid over the SOC window, final SOC within
+``target +- soc_tolerance`` (generic solver :mod:`hevjax.dp`, strict boundary);
+the window must hold several grid cells: near a stop the SOC moves by less than
+a cell per step whatever the control, and each such step narrows the reachable
+set by one cell (see :mod:`hevjax.dp`). The optimal
+control sequence is replayed through :func:`hevjax.simulate`, so DP is judged
+by the same forward simulation as every strategy.
+
+PMP: ``H = fuel - lambda I_eff dt / Q`` minimised at every step, ``lambda``
+constant per cycle and found by bisection on the final SOC, vectorised over
+cycles with a fixed number of iterations. The equivalent ECMS factor
+``s = -lambda LHV / (Q V_oc(x_target))`` converts it to ``H = fuel + s P dt / LHV``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._control import AbstractController
+from ._dp import dp_solve
+from ._powertrain import (
+    Control,
+    PowertrainState,
+    Status,
+    engine_candidates,
+    evaluate_candidates,
+    open_circuit_voltage,
+    step,
+)
+from ._simulate import length_buckets, simulate_per_cycle
+
+_UNMET = Status.DEMAND_UNMET
+
+
+def demand_impossible(params, demand, n_torques):
+    """True when even the full engine and motor torque cannot meet the step's wheel demand."""
+    controls = engine_candidates(params, demand, n_torques)
+    full = Control(engine_on=controls.engine_on[-1], engine_torque=controls.engine_torque[-1])
+    state = PowertrainState(soc=params.soc_target, engine_on=jnp.ones((), bool))
+    return (step(params, state, full, demand).status & _UNMET) != 0
+
+
+def admissible(status, full, impossible) -> jax.Array:
+    """Admissible candidates (see the module docstring): no Status bit, or -- where the demand
+    cannot be met at all -- the full-torque candidate with only the demand unmet."""
+    return (status == 0) | (impossible & (status == _UNMET) & full)
+
+
+def _pick(score, ok):
+    """Index of the best admissible candidate; 0 (engine off) when none is."""
+    return jnp.where(ok.any(), jnp.argmin(jnp.where(ok, score, jnp.inf)), 0)
+
+
+class PMP(AbstractController):
+    """Pontryagin's minimum principle with a constant co-state ``costate`` (kg per unit SOC, < 0)."""
+
+    costate: Float[Array, ""]
+    n_torques: int = eqx.field(static=True, default=41)
+
+    def step(self, params, state, controller_state, demand):
+        controls = engine_candidates(params, demand, self.n_torques)
+        r = evaluate_candidates(params, state, controls, demand)
+        h = r.fuel + self.costate * (r.soc - state.soc)
+        full = jnp.arange(self.n_torques + 1) == self.n_torques
+        i = _pick(h, admissible(r.status, full, demand_impossible(params, demand, self.n_torques)))
+        return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), controller_state
+
+
+class Replay(AbstractController):
+    """Replays a control sequence: candidate index per step into :func:`hevjax.engine_candidates`."""
+
+    choice: Int[Array, " n_steps"]
+    n_torques: int = eqx.field(static=True, default=41)
+
+    def init(self, params):
+        return jnp.zeros((), jnp.int32)
+
+    def step(self, params, state, k, demand):
+        controls = engine_candidates(params, demand, self.n_torques)
+        i = jnp.clip(self.choice[k], 0, self.n_torques)
+        return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), k + 1
+
+
+def equivalence_factor(params, costate):
+    """ECMS factor s equivalent to the PMP co-state (dimensionless)."""
+    voc = open_circuit_voltage(params.battery, params.soc_target)
+    return -np.asarray(costate) * float(params.fuel_lhv) / (float(params.battery.capacity) * float(voc))
+
+
+def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 24, costate_range=(-4.0, 0.0),
+              soc_tolerance: float = 0.002, bucket_steps: int = 1200, progress=None) -> dict:
+    """Co-state per cycle by bisection on the final SOC; returns NumPy arrays per cycle.
+
+    ``reachable``: the target lies between the final SOCs at the two ends of
+    ``costate_range``; ``converged``: the final SOC is within ``soc_tolerance``.
+    """
+    target = float(params.soc_target)
+    n = len(cycles)
+    lam = np.zeros(n)
+    final = np.zeros(n)
+    reachable = np.zeros(n, bool)
+    for b, (idx, batch) in enumerate(length_buckets(cycles, bucket_steps)):
+        m = len(idx)
+
+        def run(values):
+            s = simulate_per_cycle(params, PMP(costate=jnp.asarray(values), n_torques=n_torques), batch).summary
+            return np.asarray(s.soc_final)
+
+        lo = np.full(m, costate_range[0])  # most negative: charges most, highest final SOC
+        hi = np.full(m, costate_range[1])
+        x_lo, x_hi = run(lo), run(hi)
+        ok = (x_lo >= target) & (x_hi <= target)
+        for it in range(iterations):
+            mid = 0.5 * (lo + hi)
+            x_mid = run(mid)
+            above = x_mid >= target
+            lo = np.where(above, mid, lo)
+            x_lo = np.where(above, x_mid, x_lo)
+            hi = np.where(above, hi, mid)
+            x_hi = np.where(above, x_hi, x_mid)
+            if progress is not None:
+                progress(b, it)
+        pick_lo = np.abs(x_lo - target) <= np.abs(x_hi - target)
+        lam[idx] = np.where(pick_lo, lo, hi)
+        final[idx] = np.where(pick_lo, x_lo, x_hi)
+        reachable[idx] = ok
+    return dict(costate=lam, equivalence_factor=equivalence_factor(params, lam), soc_final=final,
+                reachable=reachable, converged=reachable & (np.abs(final - target) <= soc_tolerance))
+
+
+def _dp_model(params, n_torques, event_cost=None):
+    """HEV model for the generic DP: state (SOC,) or, with an event cost, (SOC, engine on)."""
+
+    def model(x, u, demand):
+        i = u[0]
+        controls = engine_candidates(params, demand, n_torques)
+        control = Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
+        on_before = (x[1] > 0.5) if event_cost is not None else jnp.zeros((), bool)
+        r = step(params, PowertrainState(soc=x[0], engine_on=on_before), control, demand)
+        ok = admissible(r.status, i == n_torques, demand_impossible(params, demand, n_torques))
+        if event_cost is None:
+            return r.soc[None], r.fuel, ok
+        on_after = control.engine_on.astype(x.dtype)
+        cost = r.fuel + event_cost * (on_after - x[1]) ** 2  # thesis 2.16
+        return jnp.stack([r.soc, on_after]), cost, ok
+
+    return model
+
+
+def dp_controls(n_torques: int):
+    """The DP's control grid: candidate indices 0 (off), 1..n_torques (engine on)."""
+    return jnp.arange(n_torques + 1, dtype=jnp.int32)[:, None]
+
+
+@eqx.filter_jit
+def _dp_batch(params, speed, slope, n_steps, soc_grid, n_torques, soc_tolerance, event_cost):
+    from ._powertrain import cycle_demand
+
+    model = _dp_model(params, n_torques, event_cost)
+    eps = 1e-9  # grid nodes on the edge of the window belong to it
+    low = (params.soc_target - soc_tolerance - eps)[None]
+    high = (params.soc_target + soc_tolerance + eps)[None]
+    grids = (soc_grid,)
+    x0 = params.soc_initial[None]
+    if event_cost is not None:  # engine state: a two-node axis, free at the end, off at the start
+        grids = (soc_grid, jnp.array([0.0, 1.0], soc_grid.dtype))
+        low, high = jnp.concatenate([low, jnp.zeros(1)]), jnp.concatenate([high, jnp.ones(1)])
+        x0 = jnp.concatenate([x0, jnp.zeros(1)])
+
+    def one(v, th, n):
+        demand = cycle_demand(params, v, th)
+        mask = jnp.arange(v.shape[0] - 1) < n
+        sol = dp_solve(model, grids, dp_controls(n_torques), demand, (low, high), x0, mask=mask)
+        return sol.controls, sol.total_cost, sol.feasible, sol.states[-1, 0]
+
+    return jax.vmap(one)(speed, slope, n_steps)
+
+
+def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 41, soc_tolerance: float | None = None,
+                    event_cost: float | None = None, bucket_steps: int = 1200, chunk: int = 25,
+                    progress=None) -> dict:
+    """HEV DP on each cycle: optimal candidate index per step, cost (kg; fuel plus the event cost
+    ``event_cost`` in kg per engine start or stop when given), feasibility, final SOC.
+
+    The SOC grid spans the SOC window with ``n_soc`` points; the final SOC must lie
+    within ``soc_target +- soc_tolerance`` (default 0.005: 11 nodes of the default
+    401-point grid, which the strict boundary treatment of :mod:`hevjax.dp` needs at
+    the end of a cycle). With ``event_cost`` the state adds the engine state (thesis 2.16)."""
+    b = params.battery
+    soc_grid = jnp.linspace(b.soc_min, b.soc_max, n_soc)
+    if soc_tolerance is None:
+        soc_tolerance = 0.005
+    n = len(cycles)
+    out = dict(choice=[None] * n, fuel=np.zeros(n), feasible=np.zeros(n, bool), soc_final=np.zeros(n))
+    for idx, batch in length_buckets(cycles, bucket_steps):
+        for start in range(0, len(idx), chunk):
+            sel = slice(start, start + chunk)
+            us, cost, ok, xf = _dp_batch(params, batch.speed[sel], batch.slope[sel], batch.n_steps[sel], soc_grid,
+                                         n_torques, jnp.asarray(soc_tolerance),
+                                         None if event_cost is None else jnp.asarray(event_cost))
+            for j, i in enumerate(idx[sel]):
+                out["choice"][i] = np.asarray(us[j])[: cycles[i].n_steps]
+                out["fuel"][i] = float(cost[j])
+                out["feasible"][i] = bool(ok[j])
+                out["soc_final"][i] = float(xf[j])
+            if progress is not None:
+                progress(int(idx[sel][-1]))
+    return out

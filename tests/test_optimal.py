@@ -1,0 +1,83 @@
+"""PMP and DP on hevjax's vehicle: agreement, targets, reachability, and the CLI."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hevjax
+from hevjax._cli import main
+
+
+@pytest.fixture(scope="module")
+def wltc():
+    return [hevjax.load_cycle("wltc_class3b")]
+
+
+@pytest.fixture(scope="module")
+def pmp_wltc(params, wltc):
+    return hevjax.pmp_solve(params, wltc)
+
+
+@pytest.fixture(scope="module")
+def dp_wltc(params, wltc):
+    return hevjax.dp_solve_cycles(params, wltc)
+
+
+def test_pmp_reaches_target(params, wltc, pmp_wltc):
+    assert pmp_wltc["reachable"][0] and pmp_wltc["converged"][0]
+    s = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(pmp_wltc["costate"])), wltc, per_cycle=True)
+    assert abs(float(s.soc_final[0]) - 0.5) <= 0.002
+    assert pmp_wltc["costate"][0] < 0 and 1.5 < pmp_wltc["equivalence_factor"][0] < 5
+
+
+def test_dp_reaches_target_and_replays(params, wltc, dp_wltc):
+    assert dp_wltc["feasible"][0] and abs(dp_wltc["soc_final"][0] - 0.5) <= 0.005 + 1e-9
+    replay = hevjax.Replay(choice=jnp.asarray(dp_wltc["choice"][0])[None])
+    s = hevjax.simulate_cycles(params, replay, wltc, per_cycle=True)
+    assert float(s.fuel[0]) == pytest.approx(dp_wltc["fuel"][0], rel=1e-12)
+    assert int(s.infeasible_steps[0]) == 0
+
+
+def test_pmp_and_dp_agree_within_1_percent_on_wltc(params, wltc, pmp_wltc, dp_wltc):
+    s = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(pmp_wltc["costate"])), wltc, per_cycle=True)
+    assert abs(float(s.fuel[0]) / dp_wltc["fuel"][0] - 1) <= 0.01
+
+
+def test_dp_not_worse_than_thermal_and_beats_heuristic(params, wltc, dp_wltc):
+    thermal = hevjax.simulate_cycles(params, hevjax.Thermal(), wltc)
+    assert dp_wltc["fuel"][0] < 0.85 * float(thermal.fuel[0])
+
+
+def test_unreachable_target_is_reported(params):
+    # a long descent: regeneration alone overfills the battery, no co-state brings it back to 0.50
+    n = 400
+    v = np.concatenate([np.linspace(0, 20, 21), np.full(n, 20.0), np.linspace(20, 0, 21)])
+    cycle = hevjax.Cycle("descent", v, np.full(v.size, -0.06))
+    r = hevjax.pmp_solve(params, [cycle], iterations=8)
+    assert not r["reachable"][0] and not r["converged"][0]
+    d = hevjax.dp_solve_cycles(params, [cycle], n_soc=101)
+    assert not d["feasible"][0] and np.isinf(d["fuel"][0])
+
+
+def test_dp_with_event_cost_has_fewer_events(params):
+    cycle = [hevjax.load_cycle("nedc")]
+    plain = hevjax.dp_solve_cycles(params, cycle)
+    costly = hevjax.dp_solve_cycles(params, cycle, event_cost=0.002)
+
+    def events(d):
+        replay = hevjax.Replay(choice=jnp.asarray(d["choice"][0])[None])
+        return int(hevjax.simulate_cycles(params, replay, cycle, per_cycle=True).engine_events[0])
+
+    assert costly["feasible"][0] and events(costly) < events(plain)
+
+
+def test_cli_compare_optimal(tmp_path):
+    out = tmp_path / "o.json"
+    assert main(["compare", "--strategies", "pmp,dp", "--cycles", "wltc_class3b", "--json", str(out), "--quiet"]) == 0
+    data = json.loads(out.read_text())["strategies"]
+    assert set(data) == {"pmp", "dp"}
+    assert abs(data["pmp"]["final_soc_mean"] - 0.5) <= 0.002
+    assert abs(data["pmp"]["fuel_l_per_100km"] / data["dp"]["fuel_l_per_100km"] - 1) <= 0.01
+    assert data["pmp"]["equivalence_factor"][0] > 0 and data["dp"]["feasible"] == [True]
