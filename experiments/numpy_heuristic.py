@@ -197,7 +197,7 @@ def thermal_cycle(model, speed):
         model.m_tmax, model.m_tmin, model.m_pmax = saved
 
 
-def dp_cycle(model, speed, n_soc=401, n_torques=41, tol=0.002, soc_target=0.5):
+def dp_cycle(model, speed, n_soc=401, n_torques=41, tol=0.005, soc_target=0.5):
     """Plain NumPy DP (backward recursion over a SOC grid, same controls and boundary rule as hevjax)."""
     v, a, torque, wheel_speed, gears = model.demand(speed)
     grid = np.linspace(model.soc_lo, model.soc_hi, n_soc)

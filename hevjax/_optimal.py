@@ -101,7 +101,7 @@ def equivalence_factor(params, costate):
     return -np.asarray(costate) * float(params.fuel_lhv) / (float(params.battery.capacity) * float(voc))
 
 
-def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 24, costate_range=(-4.0, 0.0),
+def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16, costate_range=(-2.0, 0.0),
               soc_tolerance: float = 0.002, bucket_steps: int = 1200, progress=None) -> dict:
     """Co-state per cycle by bisection on the final SOC; returns NumPy arrays per cycle.
 
