@@ -193,7 +193,8 @@ def test_shipped_strategy_config_identical_to_configs_dir():
 
 def test_cli_compare_json(tmp_path, capsys):
     out = tmp_path / "cmp.json"
-    assert main(["compare", "--cycles", "nedc,artemis_urban", "--json", str(out), "--quiet"]) == 0
+    assert main(["compare", "--strategies", "thermal,heuristic", "--cycles", "nedc,artemis_urban", "--json", str(out),
+                 "--quiet"]) == 0
     data = json.loads(out.read_text())
     keys = {"fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
             "final_soc_min", "soc_min", "soc_max", "gain_vs_thermal_pct", "per_cycle"}
