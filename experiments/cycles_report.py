@@ -29,11 +29,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 
 import jax
@@ -63,40 +61,8 @@ MARKOV_SPEED_KMH = 40.0
 
 # ---------------------------------------------------------------- atomic writes
 
-def _atomic(path: str, write) -> None:
-    """Call ``write(tmp_path)``, then rename the temporary file onto ``path``."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def save_figure(fig, path: str) -> None:
-    _atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=150, bbox_inches="tight"))
-    plt.close(fig)
-
-
-def save_json(path: str, data) -> None:
-    text = json.dumps(data, indent=2) + "\n"
-    if path == "-":
-        sys.stdout.write(text)
-        return
-
-    def write(tmp):
-        with open(tmp, "w") as fh:
-            fh.write(text)
-
-    _atomic(path, write)
+save_figure = hevjax._io.save_figure
+save_json = hevjax._io.write_json
 
 
 # ---------------------------------------------------------------- statistics

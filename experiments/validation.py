@@ -26,10 +26,8 @@ Every file is written atomically (temporary file in the same folder, then ``os.r
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 
 import jax
 
@@ -55,40 +53,8 @@ BSFC_RANGE = (230.0, 450.0)  # g/kWh, colour scale of the BSFC map
 
 # ---------------------------------------------------------------- atomic writes
 
-def _atomic(path: str, write) -> None:
-    """Call ``write(tmp_path)``, then rename the temporary file onto ``path``."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def save_figure(fig, path: str) -> None:
-    _atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=150, bbox_inches="tight"))
-    plt.close(fig)
-
-
-def save_json(path: str, data) -> None:
-    text = json.dumps(data, indent=2) + "\n"
-    if path == "-":
-        sys.stdout.write(text)
-        return
-
-    def write(tmp):
-        with open(tmp, "w") as fh:
-            fh.write(text)
-
-    _atomic(path, write)
+save_figure = hevjax._io.save_figure
+save_json = hevjax._io.write_json
 
 
 # ---------------------------------------------------------------- 1. pure thermal per cycle

@@ -21,6 +21,9 @@ def write_atomic_bytes(path: "str | os.PathLike", data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the usual mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -35,3 +38,15 @@ def write_json(path: "str | os.PathLike", data) -> None:
         print(text, end="")
     else:
         write_atomic(path, text)
+
+
+def save_figure(fig, path: "str | os.PathLike", dpi: int = 150) -> None:
+    """A matplotlib figure as PNG, written atomically, then closed."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    write_atomic_bytes(path, buf.getvalue())

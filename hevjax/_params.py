@@ -160,7 +160,7 @@ def params_from_spec(spec: _config.VehicleSpec) -> VehicleParams:
 
 def _check_coverage(spec, engine_table, motor_table):
     """The maps must cover the operating range the config declares."""
-    e, m = spec.engine, spec.motor
+    e = spec.engine
     if engine_table.speed[0] > e.idle_speed or engine_table.speed[-1] < e.max_speed:
         raise ValueError(f"engine.map: speed range {engine_table.speed[0] / _maps.RPM:.0f}-"
                          f"{engine_table.speed[-1] / _maps.RPM:.0f} rpm does not cover idle_speed_rpm to max_speed_rpm")
