@@ -74,6 +74,7 @@ def main():
         dpr, run = _timed(lambda: hevjax.dp_solve_cycles(params, r100))
         ok = dpr["feasible"]
         out.update(dp_random100_s=run, dp_random100_feasible=int(ok.sum()),
+                   dp_random100_refined=int((dpr["soc_points"] > 401).sum()),
                    dp_random100_l100=float(hevjax.fuel_l_per_100km(params, dpr["fuel"][ok].sum(), dist[ok].sum())),
                    pmp_random100_l100_same_cycles=float(hevjax.fuel_l_per_100km(params, fuel[ok].sum(),
                                                                                 dist[ok].sum())),

@@ -192,21 +192,41 @@ def _dp_batch(params, speed, slope, n_steps, soc_grid, n_torques, soc_tolerance,
 
 def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 41, soc_tolerance: float | None = None,
                     event_cost: float | None = None, bucket_steps: int = 1200, chunk: int = 25,
-                    progress=None) -> dict:
+                    refine_infeasible: bool = True, progress=None) -> dict:
     """HEV DP on each cycle: optimal candidate index per step, cost (kg; fuel plus the event cost
     ``event_cost`` in kg per engine start or stop when given), feasibility, final SOC.
 
     The SOC grid spans the SOC window with ``n_soc`` points; the final SOC must lie
     within ``soc_target +- soc_tolerance`` (default 0.005: 11 nodes of the default
     401-point grid, which the strict boundary treatment of :mod:`hevjax.dp` needs at
-    the end of a cycle). With ``event_cost`` the state adds the engine state (thesis 2.16)."""
-    b = params.battery
-    soc_grid = jnp.linspace(b.soc_min, b.soc_max, n_soc)
+    the end of a cycle). With ``event_cost`` the state adds the engine state (thesis 2.16).
+
+    ``refine_infeasible``: cycles with no feasible path on the grid are solved once
+    more on a grid twice as fine (the strict boundary's conservatism shrinks with the
+    cell); ``soc_points`` says which grid each cycle was solved on, and cycles still
+    without a feasible path stay ``feasible=False``."""
     if soc_tolerance is None:
         soc_tolerance = 0.005
     n = len(cycles)
-    out = dict(choice=[None] * n, fuel=np.zeros(n), feasible=np.zeros(n, bool), soc_final=np.zeros(n))
-    for idx, batch in length_buckets(cycles, bucket_steps):
+    out = dict(choice=[None] * n, fuel=np.zeros(n), feasible=np.zeros(n, bool), soc_final=np.zeros(n),
+               soc_points=np.full(n, n_soc))
+    _dp_into(out, params, cycles, np.arange(n), n_soc, n_torques, soc_tolerance, event_cost, bucket_steps, chunk,
+             progress)
+    retry = np.flatnonzero(~out["feasible"])
+    if refine_infeasible and retry.size:
+        fine = 2 * n_soc - 1
+        _dp_into(out, params, cycles, retry, fine, n_torques, soc_tolerance, event_cost, bucket_steps, chunk,
+                 progress)
+        out["soc_points"][retry] = fine
+    return out
+
+
+def _dp_into(out, params, cycles, which, n_soc, n_torques, soc_tolerance, event_cost, bucket_steps, chunk, progress):
+    b = params.battery
+    soc_grid = jnp.linspace(b.soc_min, b.soc_max, n_soc)
+    subset = [cycles[i] for i in which]
+    for idx_local, batch in length_buckets(subset, bucket_steps):
+        idx = which[idx_local]
         for start in range(0, len(idx), chunk):
             sel = slice(start, start + chunk)
             us, cost, ok, xf = _dp_batch(params, batch.speed[sel], batch.slope[sel], batch.n_steps[sel], soc_grid,
@@ -219,4 +239,3 @@ def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 
                 out["soc_final"][i] = float(xf[j])
             if progress is not None:
                 progress(int(idx[sel][-1]))
-    return out

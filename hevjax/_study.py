@@ -45,6 +45,7 @@ def _dp(params, cycles, strategy_config, progress):
     for i, ch in enumerate(r["choice"]):
         choice[i, : ch.size] = ch
     info = dict(dp_fuel_g=(r["fuel"] * 1e3).tolist(), feasible=r["feasible"].tolist(),
+                soc_points=r["soc_points"].tolist(),
                 infeasible_cycles=[c.name for c, ok in zip(cycles, r["feasible"]) if not ok])
     return Replay(choice=jnp.asarray(choice)), True, info
 
