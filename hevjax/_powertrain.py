@@ -275,7 +275,8 @@ def step(params: VehicleParams, state: PowertrainState, control: Control, demand
                       engine_torque=engine_torque, engine_speed=engine_speed,
                       clutch_speed=jnp.where(running, geared_speed, 0.0), motor_torque=motor_torque,
                       motor_speed=motor_speed, brake_torque=brake, motor_power=motor_power,
-                      battery_current=current, open_circuit_voltage=open_circuit_voltage(ba, state.soc), soc=soc_next, engine_on=on, status=status.astype(jnp.int32),
+                      battery_current=current, open_circuit_voltage=open_circuit_voltage(ba, state.soc),
+                      soc=soc_next, engine_on=on, status=status.astype(jnp.int32),
                       engine_saturated=saturated, regen_curtailed=curtail)
 
 
