@@ -239,3 +239,36 @@ def _dp_into(out, params, cycles, which, n_soc, n_torques, soc_tolerance, event_
                 out["soc_final"][i] = float(xf[j])
             if progress is not None:
                 progress(int(idx[sel][-1]))
+
+
+class ECMS(AbstractController):
+    """Adaptive ECMS (thesis 2.34-2.38): minimise ``H = fuel + psi (e_{k+1} - e_k)^2 + s_k P dt / LHV``
+    over the candidates (engine off included), ``s_k = s0 - kp (x_k - x_target)``.
+
+    ``P`` is the inverter's electric power (> 0 discharging); ``e`` the engine state of the
+    powertrain state. ``psi`` in kg per engine event; ``psi = 0`` is unconstrained ECMS.
+    """
+
+    s0: Float[Array, ""]
+    kp: Float[Array, ""]
+    psi: Float[Array, ""]
+    n_torques: int = eqx.field(static=True, default=41)
+
+    def step(self, params, state, controller_state, demand):
+        controls = engine_candidates(params, demand, self.n_torques)
+        r = evaluate_candidates(params, state, controls, demand)
+        s = self.s0 - self.kp * (state.soc - params.soc_target)
+        event = (controls.engine_on != state.engine_on).astype(r.fuel.dtype)
+        h = r.fuel + self.psi * event + s * r.motor_power * params.time_step / params.fuel_lhv
+        full = jnp.arange(self.n_torques + 1) == self.n_torques
+        i = _pick(h, admissible(r.status, full, demand_impossible(params, demand, self.n_torques)))
+        return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), controller_state
+
+
+def default_ecms_factor(params, cycles=None) -> float:
+    """s0: the mean PMP-equivalent factor over reference cycles (default: every shipped cycle)."""
+    from ._cycles import reference_cycles
+
+    r = pmp_solve(params, reference_cycles() if cycles is None else cycles)
+    ok = r["reachable"]
+    return float(np.mean(r["equivalence_factor"][ok]))

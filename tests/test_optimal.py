@@ -81,3 +81,14 @@ def test_cli_compare_optimal(tmp_path):
     assert abs(data["pmp"]["final_soc_mean"] - 0.5) <= 0.002
     assert abs(data["pmp"]["fuel_l_per_100km"] / data["dp"]["fuel_l_per_100km"] - 1) <= 0.01
     assert data["pmp"]["equivalence_factor"][0] > 0 and data["dp"]["feasible"] == [True]
+
+
+def test_ecms_controller_event_cost_reduces_events(params):
+    cycles = hevjax.batch_cycles(hevjax.load_cycles("nedc,udds"))
+    free = hevjax.ECMS(s0=jnp.asarray(3.0), kp=jnp.asarray(5.0), psi=jnp.asarray(0.0))
+    costly = hevjax.ECMS(s0=jnp.asarray(3.0), kp=jnp.asarray(5.0), psi=jnp.asarray(1e-3))
+    a = hevjax.simulate(params, free, cycles).summary
+    b = hevjax.simulate(params, costly, cycles).summary
+    assert np.all(np.asarray(b.engine_events) < np.asarray(a.engine_events))
+    for s in (a, b):
+        assert float(s.soc_min.min()) >= 0.3 and float(s.soc_max.max()) <= 0.7
