@@ -36,8 +36,9 @@ def _run_strategies(args, names, default_cycles):
     for i, name in enumerate(run):
         tag = f"  [{i + 1}/{len(run)}] {name}"
         t0 = time.perf_counter()
-        if name in ("pmp", "dp"):
-            log(f"{tag}: solving off-line (compiling on first use) ...")
+        if name in ("pmp", "dp", "ecms"):
+            log(f"{tag}: solving off-line ({'s0 from PMP on the reference cycles' if name == 'ecms' else 'the cycles'};"
+                " compiling on first use) ...")
         ctrl, per_cycle, info = build_strategy(
             name, params, cycles, args.strategy_config,
             progress=lambda *a, tag=tag: log(f"{tag}: ... {'/'.join(str(x) for x in a)}"))
@@ -212,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cmp_ = sub.add_parser("compare", help="the study's comparison: every strategy on random100 (Table 3.1)")
     cmp_.add_argument("--strategies", default=None,
-                      help="comma list of " + ", ".join(strategy_names()) + " (default: thermal,heuristic,pmp)")
+                      help="comma list of " + ", ".join(strategy_names()) + " (default: thermal,heuristic,ecms,pmp)")
     common(cmp_, "random100")
     cmp_.set_defaults(func=_compare)
 

@@ -261,6 +261,12 @@ def _field(key: str, kind: str, factor: float, rule: str | None, x: Any, base_di
         return _number(key, x, rule) * factor
     if kind == "int":
         return _number(key, x, rule, integer=True)
+    if kind == "auto":  # a number, or the word auto (computed later)
+        if x == "auto":
+            return None
+        if isinstance(x, str):
+            raise ValueError(f"{key} = {x!r}: must be 'auto' or a finite number {_RULES[rule][1]}")
+        return _number(key, x, rule) * factor
     if kind == "nums":
         if not isinstance(x, (list, tuple)):
             raise ValueError(
@@ -422,8 +428,19 @@ class HeuristicSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class EcmsSpec:
+    """Adaptive ECMS (thesis 2.34-2.38). ``s0`` None: computed from PMP over the reference cycles."""
+
+    s0: float | None
+    kp: float  # per unit SOC (SOC as a fraction)
+    psi: float  # kg per engine event
+    torques: int  # engine-torque candidates per step (plus engine off)
+
+
+@dataclasses.dataclass(frozen=True)
 class StrategiesSpec:
     heuristic: HeuristicSpec
+    ecms: EcmsSpec
     source: str
 
 
@@ -436,6 +453,12 @@ _STRATEGY_SCHEMA = {
         "battery_charge_power_max_kw": ("charge_power_max", "num", 1e3, "pos"),
         "battery_discharge_power_max_kw": ("discharge_power_max", "num", 1e3, "pos"),
         "candidates": ("candidates", "int", 1, "pos"),
+    }),
+    "ecms": (EcmsSpec, {
+        "equivalence_factor": ("s0", "auto", 1.0, "pos"),
+        "kp": ("kp", "num", 1.0, "nonneg"),
+        "psi_kg_per_event": ("psi", "num", 1.0, "nonneg"),
+        "torques": ("torques", "int", 1, "pos"),
     }),
 }
 

@@ -39,6 +39,7 @@ from ._powertrain import (
     engine_candidates,
     evaluate_candidates,
     open_circuit_voltage,
+    soc_derivative_current,
     step,
 )
 from ._simulate import length_buckets, simulate_per_cycle
@@ -245,8 +246,10 @@ class ECMS(AbstractController):
     """Adaptive ECMS (thesis 2.34-2.38): minimise ``H = fuel + psi (e_{k+1} - e_k)^2 + s_k P dt / LHV``
     over the candidates (engine off included), ``s_k = s0 - kp (x_k - x_target)``.
 
-    ``P`` is the inverter's electric power (> 0 discharging); ``e`` the engine state of the
-    powertrain state. ``psi`` in kg per engine event; ``psi = 0`` is unconstrained ECMS.
+    ``P`` is the battery's internal (chemical) power ``V_oc I_eff`` (> 0 discharging), with the
+    charging current times the faradaic efficiency: the power that changes the SOC, so that for
+    a constant ``s`` the Hamiltonian is PMP's (:func:`equivalence_factor`). ``e`` is the engine
+    state of the powertrain state. ``psi`` in kg per engine event; ``psi = 0`` is unconstrained ECMS.
     """
 
     s0: Float[Array, ""]
@@ -259,7 +262,8 @@ class ECMS(AbstractController):
         r = evaluate_candidates(params, state, controls, demand)
         s = self.s0 - self.kp * (state.soc - params.soc_target)
         event = (controls.engine_on != state.engine_on).astype(r.fuel.dtype)
-        h = r.fuel + self.psi * event + s * r.motor_power * params.time_step / params.fuel_lhv
+        chemical = r.open_circuit_voltage * soc_derivative_current(params.battery, r.battery_current)
+        h = r.fuel + self.psi * event + s * chemical * params.time_step / params.fuel_lhv
         full = jnp.arange(self.n_torques + 1) == self.n_torques
         i = _pick(h, admissible(r.status, full, demand_impossible(params, demand, self.n_torques)))
         return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), controller_state

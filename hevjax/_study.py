@@ -15,7 +15,7 @@ import numpy as np
 import jax.numpy as jnp
 
 from ._control import AbstractController, Heuristic, Thermal
-from ._optimal import PMP, Replay, dp_solve_cycles, pmp_solve
+from ._optimal import ECMS, PMP, Replay, default_ecms_factor, dp_solve_cycles, pmp_solve
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
 from ._simulate import fuel_l_per_100km, simulate_cycles, simulate_initial_soc, to_numpy
@@ -23,7 +23,7 @@ from ._simulate import fuel_l_per_100km, simulate_cycles, simulate_initial_soc, 
 SOC_CORRECTION_OFFSETS = (-0.05, 0.05)  # initial-SOC offsets of the extra runs of the SOC correction
 
 
-DEFAULT_COMPARE = ("thermal", "heuristic", "pmp")  # DP on request (--strategies ...,dp)
+DEFAULT_COMPARE = ("thermal", "heuristic", "ecms", "pmp")  # DP on request (--strategies ...,dp)
 
 
 def strategy_names() -> tuple[str, ...]:
@@ -50,8 +50,19 @@ def _dp(params, cycles, strategy_config, progress):
     return Replay(choice=jnp.asarray(choice)), True, info
 
 
+def _ecms(params, cycles, strategy_config, progress):
+    from ._config import load_strategy_config
+
+    e = load_strategy_config(strategy_config).ecms
+    s0 = default_ecms_factor(params) if e.s0 is None else e.s0
+    ctrl = ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(e.kp), psi=jnp.asarray(e.psi), n_torques=e.torques)
+    return ctrl, False, dict(s0=s0, s0_source="auto: mean PMP factor, reference cycles" if e.s0 is None else "config",
+                             kp=e.kp, psi_kg_per_event=e.psi)
+
+
 _BUILDERS = {
     "thermal": lambda params, cycles, cfg, progress: (Thermal(), False, {}),
+    "ecms": _ecms,
     "heuristic": lambda params, cycles, cfg, progress: (Heuristic.from_config(cfg), False, {}),
     "pmp": _pmp,
     "dp": _dp,

@@ -174,13 +174,37 @@ def test_heuristic_keeps_soc_window_on_random100(params):
     (lambda h: h.pop("soc_high"), r"heuristic.soc_high: missing key"),
     (lambda h: h.update(gain=1), r"heuristic.gain: unknown key"),
 ])
-def test_bad_strategy_config(mutate, message):
+def test_bad_strategy_config(mutate, message):  # mutations of the heuristic section
     import yaml
 
     raw = yaml.safe_load(hevjax._config.default_strategies_path().read_text())
     mutate(raw["heuristic"])
     with pytest.raises(ValueError, match=message):
         hevjax.load_strategy_config(raw)
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda e: e.update(equivalence_factor="fast"), r"ecms.equivalence_factor = 'fast': must be 'auto' or a finite"),
+    (lambda e: e.update(equivalence_factor=-1.0), r"ecms.equivalence_factor = -1.0: out of range; must be > 0"),
+    (lambda e: e.update(kp=float("nan")), r"ecms.kp = nan: must be a finite number"),
+    (lambda e: e.update(psi_kg_per_event=-1e-3), r"ecms.psi_kg_per_event = -0.001: out of range; must be >= 0"),
+])
+def test_bad_ecms_config(mutate, message):
+    import yaml
+
+    raw = yaml.safe_load(hevjax._config.default_strategies_path().read_text())
+    mutate(raw["ecms"])
+    with pytest.raises(ValueError, match=message):
+        hevjax.load_strategy_config(raw)
+
+
+def test_ecms_config_auto_and_number():
+    import yaml
+
+    raw = yaml.safe_load(hevjax._config.default_strategies_path().read_text())
+    assert hevjax.load_strategy_config(raw).ecms.s0 is None
+    raw["ecms"]["equivalence_factor"] = 2.5
+    assert hevjax.load_strategy_config(raw).ecms.s0 == 2.5
 
 
 def test_shipped_strategy_config_identical_to_configs_dir():

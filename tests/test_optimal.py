@@ -92,3 +92,15 @@ def test_ecms_controller_event_cost_reduces_events(params):
     assert np.all(np.asarray(b.engine_events) < np.asarray(a.engine_events))
     for s in (a, b):
         assert float(s.soc_min.min()) >= 0.3 and float(s.soc_max.max()) <= 0.7
+
+
+@pytest.mark.slow
+def test_unconstrained_ecms_close_to_pmp_on_random100(params):
+    cycles = hevjax.load_random100()
+    s0 = hevjax.default_ecms_factor(params)
+    ecms = hevjax.simulate_cycles(params, hevjax.ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(3.0), psi=jnp.asarray(0.0)),
+                                  cycles)
+    r = hevjax.pmp_solve(params, cycles)
+    pmp = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(r["costate"])), cycles, per_cycle=True)
+    assert float(ecms.soc_min.min()) >= 0.3 and float(ecms.soc_max.max()) <= 0.7
+    assert abs(float(ecms.fuel.sum()) / float(pmp.fuel.sum()) - 1) <= 0.03

@@ -7,3 +7,9 @@ heuristic:                         # rule-based strategy, thesis Figure 2.3
   battery_charge_power_max_kw: 15.0
   battery_discharge_power_max_kw: 15.0
   candidates: 16                   # engine-torque candidates per step (plus the rule target and engine off)
+
+ecms:                              # adaptive ECMS, thesis 2.34-2.38: s_k = s0 - kp (x_k - 0.50)
+  equivalence_factor: auto         # s0; auto: mean PMP-equivalent factor over the shipped reference cycles
+  kp: 3.0                          # per unit SOC (SOC as a fraction)
+  psi_kg_per_event: 0.0            # engine-event cost; 0 = unconstrained ECMS
+  torques: 41                      # engine-torque candidates per step (plus engine off)
