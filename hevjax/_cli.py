@@ -89,6 +89,44 @@ def _compare(args) -> int:
     return 0
 
 
+def _floats(text, flag):
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} {text!r}; allowed: a comma list of numbers") from None
+    if not values or any(v < 0 for v in values):
+        raise ValueError(f"{flag} {text!r}; allowed: a comma list of numbers >= 0")
+    return values
+
+
+def _calibrate(args) -> int:
+    from ._cycles import load_cycles
+    from ._io import write_json
+    from ._params import load_vehicle
+    from ._study import calibrate_ecms
+
+    log = _log(args)
+    kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
+    params = load_vehicle(args.config)
+    cycles = load_cycles(args.cycles)
+    log(f"hevjax calibrate ecms: {len(kps)} x {len(psis)} settings on {len(cycles)} cycle(s); "
+        "s0 from PMP on the reference cycles unless --s0 ...")
+    results = calibrate_ecms(params, cycles, kps, psis, s0=args.s0,
+                             progress=lambda r, n: log(f"  sweep from initial SOC {r}/{n} done"))
+    if args.json:
+        write_json(args.json, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
+                                   settings=results))
+    if args.json != "-":
+        print(f"{'kp':>6s} {'psi':>8s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} {'final SOC':>9s} "
+              f"{'min final':>9s} {'SOC min':>7s} {'SOC max':>7s} {'window':>6s} {'final>=0.4':>10s}")
+        for r in results:
+            print(f"{r['kp']:6.3g} {r['psi_kg_per_event']:8.2g} {r['fuel_l_per_100km']:8.3f} "
+                  f"{r['fuel_l_per_100km_corrected']:9.3f} {r['engine_events_per_min']:10.2f} "
+                  f"{r['final_soc_mean']:9.3f} {r['final_soc_min']:9.3f} {r['soc_min']:7.3f} {r['soc_max']:7.3f} "
+                  f"{'yes' if r['soc_window_ok'] else 'no':>6s} {'yes' if r['final_soc_ok'] else 'no':>10s}")
+    return 0
+
+
 def _log(args):
     return (lambda msg: None) if getattr(args, "quiet", False) else (
         lambda msg: print(msg, file=sys.stderr, flush=True))
@@ -216,6 +254,18 @@ def build_parser() -> argparse.ArgumentParser:
                       help="comma list of " + ", ".join(strategy_names()) + " (default: thermal,heuristic,ecms,pmp)")
     common(cmp_, "random100")
     cmp_.set_defaults(func=_compare)
+
+    cal = sub.add_parser("calibrate", help="calibration sweeps of a strategy's parameters")
+    csub_ = cal.add_subparsers(dest="calibrate_command", required=True)
+    ce = csub_.add_parser("ecms", help="a k_p x psi grid of adaptive ECMS, one compiled sweep")
+    ce.add_argument("--kp", default="0.3,1,2,3,4,5", help="comma list of k_p (per unit SOC)")
+    ce.add_argument("--psi", default="0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3", help="comma list of psi (kg per event)")
+    ce.add_argument("--s0", type=float, default=None, help="equivalence factor (default: from PMP, reference cycles)")
+    ce.add_argument("--cycles", default="random100", help="cycles (default: random100)")
+    ce.add_argument("--config", default=None, help="vehicle YAML")
+    ce.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
+    ce.add_argument("--quiet", action="store_true")
+    ce.set_defaults(func=_calibrate)
 
     cyc = sub.add_parser("cycles", help="driving cycles: list, show, generate, fit the driver model")
     csub = cyc.add_subparsers(dest="cycles_command", required=True)

@@ -18,7 +18,14 @@ from ._control import AbstractController, Heuristic, Thermal
 from ._optimal import ECMS, PMP, Replay, default_ecms_factor, dp_solve_cycles, pmp_solve
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
-from ._simulate import fuel_l_per_100km, simulate_cycles, simulate_initial_soc, to_numpy
+from ._simulate import (
+    fuel_l_per_100km,
+    simulate_cycles,
+    simulate_initial_soc,
+    simulate_sweep,
+    stack_controllers,
+    to_numpy,
+)
 
 SOC_CORRECTION_OFFSETS = (-0.05, 0.05)  # initial-SOC offsets of the extra runs of the SOC correction
 
@@ -99,12 +106,20 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
     socs = np.asarray([x0, *(x0 + o for o in soc_offsets)], float)
     runs = to_numpy(simulate_cycles(params, controller, cycles, bucket_steps=bucket_steps,
                                     runner=simulate_initial_soc, initial_socs=socs, per_cycle=per_cycle))
+    out = summarize_runs(params, cycles, runs, name=name or type(controller).__name__.lower(), info=info)
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | None = None) -> dict:
+    """The study's figures from summaries of runs from several initial SOCs (leading axis:
+    run; run 0 is the nominal one), as a JSON-ready dict (see :func:`run_strategy`)."""
+    socs = runs["soc_initial"][:, 0]
     s = {k: v[0] for k, v in runs.items() if k != "pathway"}
     s["pathway"] = {k: v[0] for k, v in runs["pathway"].items()}
     fuel_runs = runs["fuel"]
     dsoc_runs = runs["soc_final"] - runs["soc_initial"]
     corrected = soc_corrected_fuel(fuel_runs, dsoc_runs)
-    elapsed = time.perf_counter() - t0
 
     l100 = lambda f, d: float(fuel_l_per_100km(params, f, d))  # noqa: E731
     minutes = s["duration"] / 60.0
@@ -128,7 +143,7 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
     agg = pathway_efficiencies(total)
     fuel, dist = float(s["fuel"].sum()), float(s["distance"].sum())
     return dict(
-        strategy=name or type(controller).__name__.lower(), n_cycles=len(cycles),
+        strategy=name, n_cycles=len(cycles),
         fuel_g=fuel * 1e3, fuel_l_per_100km=l100(fuel, dist),
         fuel_l_per_100km_corrected=l100(float(corrected.sum()), dist),
         distance_km=dist / 1e3, duration_s=float(s["duration"].sum()),
@@ -141,7 +156,7 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
         unmet_s=float(s["unmet_steps"].sum() * float(params.time_step)),
         **{k: _nan_to_none(v) for k, v in agg.items()},
         soc_correction_initial_socs=socs.tolist(),
-        wall_s=elapsed, **(info or {}), per_cycle=rows)
+        **(info or {}), per_cycle=rows)
 
 
 def add_gains(results: dict, baseline: str = "thermal") -> None:
@@ -170,3 +185,35 @@ def table(results: dict) -> str:
                      f"{'      -' if gain is None else f'{gain:7.1f}'} {pct(r['eta_powertrain'])}  "
                      f"{pct(r['z_direct'])} {100 * r['short_dwell_share']:11.1f} {r['unmet_s']:7.0f}")
     return "\n".join(lines)
+
+
+def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int = 41,
+                   soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200, progress=None) -> list[dict]:
+    """A (k_p, psi) grid of ECMS settings on ``cycles``: one compiled sweep per initial SOC and
+    length bucket. Returns one :func:`summarize_runs` dict per setting, with ``kp``, ``psi``,
+    ``soc_window_ok`` (every cycle within the SOC window) and ``final_soc_ok`` (every final
+    SOC >= 0.40, thesis 3.2)."""
+    s0 = default_ecms_factor(params) if s0 is None else float(s0)
+    grid = [(float(k), float(q)) for k in kps for q in psis]
+    if not grid:
+        raise ValueError("calibrate_ecms: empty k_p x psi grid; allowed: at least one value each")
+    controllers = stack_controllers([ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(k), psi=jnp.asarray(q),
+                                          n_torques=n_torques) for k, q in grid])
+    x0 = float(params.soc_initial)
+    runs = []
+    for r, soc in enumerate([x0, *(x0 + o for o in soc_offsets)]):
+        runs.append(to_numpy(simulate_cycles(params, controllers, cycles, bucket_steps=bucket_steps,
+                                             runner=simulate_sweep, initial_soc=soc)))
+        if progress is not None:
+            progress(r + 1, 1 + len(soc_offsets))
+    b = params.battery
+    out = []
+    for j, (k, q) in enumerate(grid):
+        per = {key: np.stack([run[key][j] for run in runs]) for key in runs[0] if key != "pathway"}
+        per["pathway"] = {key: np.stack([run["pathway"][key][j] for run in runs]) for key in runs[0]["pathway"]}
+        res = summarize_runs(params, cycles, per, name="ecms", info=dict(s0=s0, kp=k, psi_kg_per_event=q))
+        res["soc_window_ok"] = bool(per["soc_min"][0].min() >= float(b.soc_min) - 1e-12
+                                    and per["soc_max"][0].max() <= float(b.soc_max) + 1e-12)
+        res["final_soc_ok"] = bool(per["soc_final"][0].min() >= 0.40)
+        out.append(res)
+    return out

@@ -104,3 +104,35 @@ def test_unconstrained_ecms_close_to_pmp_on_random100(params):
     pmp = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(r["costate"])), cycles, per_cycle=True)
     assert float(ecms.soc_min.min()) >= 0.3 and float(ecms.soc_max.max()) <= 0.7
     assert abs(float(ecms.fuel.sum()) / float(pmp.fuel.sum()) - 1) <= 0.03
+
+
+ECMS_TRACES = []
+
+
+class CountingECMS(hevjax.ECMS):
+    def step(self, params, state, controller_state, demand):
+        ECMS_TRACES.append(1)
+        return super().step(params, state, controller_state, demand)
+
+
+def test_ecms_sweep_traces_once(params):
+    cycles = hevjax.batch_cycles(hevjax.load_cycles("nedc,udds"))
+    grid = [CountingECMS(s0=jnp.asarray(3.0), kp=jnp.asarray(k), psi=jnp.asarray(q))
+            for k in (1.0, 3.0, 5.0) for q in (0.0, 1e-4, 5e-4)]
+    ECMS_TRACES.clear()
+    s = hevjax.simulate_sweep(params, hevjax.stack_controllers(grid), cycles).summary
+    assert len(ECMS_TRACES) == 1 and s.fuel.shape == (9, 2)
+
+
+def test_cli_calibrate_ecms(tmp_path, capsys):
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", "ecms", "--kp", "1,3", "--psi", "0,1e-4", "--cycles", "nedc", "--s0", "3.0",
+                 "--json", str(out), "--quiet"]) == 0
+    settings = json.loads(out.read_text())["settings"]
+    assert [(r["kp"], r["psi_kg_per_event"]) for r in settings] == [(1.0, 0.0), (1.0, 1e-4), (3.0, 0.0), (3.0, 1e-4)]
+    for r in settings:
+        assert {"fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
+                "final_soc_min", "soc_min", "soc_max", "soc_window_ok", "final_soc_ok", "per_cycle"} <= set(r)
+    assert settings[1]["engine_events_per_min"] < settings[0]["engine_events_per_min"]
+    assert main(["calibrate", "ecms", "--kp", "a,b", "--cycles", "nedc", "--quiet"]) == 2
+    assert "--kp 'a,b'; allowed: a comma list of numbers" in capsys.readouterr().err
