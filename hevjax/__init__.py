@@ -5,7 +5,16 @@ The public API is re-exported here from private modules.
 
 from ._config import VehicleSpec, default_config_path, load_config, load_strategy_config
 from ._control import AbstractController, Heuristic, Thermal
-from ._optimal import ECMS, PMP, Replay, default_ecms_factor, dp_solve_cycles, equivalence_factor, pmp_solve
+from ._optimal import (
+    ECMS,
+    PMP,
+    Replay,
+    default_ecms_factor,
+    dp_solve_cycles,
+    equivalence_factor,
+    match_psi,
+    pmp_solve,
+)
 from ._cycles import (
     Cycle,
     CycleBatch,

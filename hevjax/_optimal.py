@@ -276,3 +276,44 @@ def default_ecms_factor(params, cycles=None) -> float:
     r = pmp_solve(params, reference_cycles() if cycles is None else cycles)
     ok = r["reachable"]
     return float(np.mean(r["equivalence_factor"][ok]))
+
+
+def match_psi(params, cycles: list, target_events, *, s0: float, kp: float, n_torques: int = 41,
+              psi_range=(1e-7, 1e-2), iterations: int = 20, bucket_steps: int = 1200, progress=None) -> dict:
+    """Per cycle, the ECMS event cost psi that gives ``target_events`` engine events (thesis 3.2.2).
+
+    Bisection on log(psi) vectorised over cycles, a fixed number of iterations; psi = 0
+    (unconstrained) is the upper end of the event count. ``reachable``: the target lies
+    between the event counts at psi = 0 and at ``psi_range[1]``; ``matched``: the count is
+    within one event of the target. Returns NumPy arrays per cycle.
+    """
+    from ._simulate import simulate_cycles
+
+    target = np.asarray(target_events, float)
+    n = len(cycles)
+    if target.shape != (n,):
+        raise ValueError(f"target_events has shape {target.shape}; allowed: one value per cycle ({n},)")
+
+    def events(psi):
+        ctrl = ECMS(s0=jnp.full(n, s0), kp=jnp.full(n, kp), psi=jnp.asarray(psi, float), n_torques=n_torques)
+        s = simulate_cycles(params, ctrl, cycles, per_cycle=True, bucket_steps=bucket_steps)
+        return np.asarray(s.engine_events, float)
+
+    e_free = events(np.zeros(n))
+    lo, hi = np.full(n, np.log(psi_range[0])), np.full(n, np.log(psi_range[1]))
+    e_lo, e_hi = events(np.exp(lo)), events(np.exp(hi))
+    reachable = (target <= e_free) & (target >= e_hi)
+    for it in range(iterations):
+        mid = 0.5 * (lo + hi)
+        e_mid = events(np.exp(mid))
+        too_many = e_mid > target
+        lo, e_lo = np.where(too_many, mid, lo), np.where(too_many, e_mid, e_lo)
+        hi, e_hi = np.where(too_many, hi, mid), np.where(too_many, e_hi, e_mid)
+        if progress is not None:
+            progress(it + 1, iterations)
+    candidates = np.stack([np.zeros(n), np.exp(lo), np.exp(hi)])
+    counts = np.stack([e_free, e_lo, e_hi])
+    best = np.argmin(np.abs(counts - target), axis=0)
+    psi = candidates[best, np.arange(n)]
+    got = counts[best, np.arange(n)]
+    return dict(psi=psi, events=got, reachable=reachable, matched=np.abs(got - target) <= 1.0)

@@ -5,6 +5,8 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import hevjax
 from hevjax._cli import main
@@ -136,3 +138,43 @@ def test_cli_calibrate_ecms(tmp_path, capsys):
     assert settings[1]["engine_events_per_min"] < settings[0]["engine_events_per_min"]
     assert main(["calibrate", "ecms", "--kp", "a,b", "--cycles", "nedc", "--quiet"]) == 2
     assert "--kp 'a,b'; allowed: a comma list of numbers" in capsys.readouterr().err
+
+
+def test_psi_matching_reaches_targets(params):
+    cycles = hevjax.load_cycles("nedc,udds,artemis_urban")
+    free = hevjax.simulate_cycles(params, hevjax.ECMS(s0=jnp.asarray(3.0), kp=jnp.asarray(3.0), psi=jnp.asarray(0.0)),
+                                  cycles)
+    target = np.maximum(np.asarray(free.engine_events) // 3, 2)
+    r = hevjax.match_psi(params, cycles, target, s0=3.0, kp=3.0)
+    assert np.all(r["reachable"])
+    assert np.all(np.abs(r["events"] - target) <= 1), (r["events"], target)
+    assert np.all(r["matched"]) and np.all(r["psi"] > 0)
+
+
+@pytest.fixture(scope="module")
+def wltc_batch():
+    return hevjax.batch_cycles(hevjax.load_cycles("wltc_class3b"))
+
+
+def _pair(params, batch, kps, psis):
+    ctrls = [hevjax.ECMS(s0=jnp.asarray(2.97), kp=jnp.asarray(float(k)), psi=jnp.asarray(float(q)))
+             for k, q in zip(kps, psis)]
+    return hevjax.simulate_sweep(params, hevjax.stack_controllers(ctrls), batch).summary
+
+
+@settings(max_examples=12, deadline=None)
+@given(a=st.floats(0.0, 8.0), b=st.floats(0.0, 8.0))
+def test_raising_kp_never_widens_soc_excursion(params, wltc_batch, a, b):
+    lo, hi = sorted((a, b))
+    s = _pair(params, wltc_batch, (lo, hi), (0.0, 0.0))
+    excursion = np.maximum(np.asarray(s.soc_max[:, 0]) - 0.5, 0.5 - np.asarray(s.soc_min[:, 0]))
+    assert excursion[1] <= excursion[0] + 1e-12
+
+
+@settings(max_examples=12, deadline=None)
+@given(a=st.floats(-7.0, -2.0), b=st.floats(-7.0, -2.0), zero=st.booleans())
+def test_raising_psi_never_raises_events(params, wltc_batch, a, b, zero):
+    lo, hi = sorted((10.0**a, 10.0**b))
+    s = _pair(params, wltc_batch, (3.0, 3.0), (0.0 if zero else lo, hi))
+    events = np.asarray(s.engine_events[:, 0])
+    assert events[1] <= events[0]
