@@ -28,6 +28,7 @@ from ._simulate import (
 )
 
 SOC_CORRECTION_OFFSETS = (-0.05, 0.05)  # initial-SOC offsets of the extra runs of the SOC correction
+SOC_BOUND_MARGIN = 1e-3  # a run that comes this close to a SOC bound counts as hitting it
 
 
 DEFAULT_COMPARE = ("thermal", "heuristic", "ecms", "pmp")  # DP on request (--strategies ...,dp)
@@ -191,8 +192,9 @@ def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int =
                    soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200, progress=None) -> list[dict]:
     """A (k_p, psi) grid of ECMS settings on ``cycles``: one compiled sweep per initial SOC and
     length bucket. Returns one :func:`summarize_runs` dict per setting, with ``kp``, ``psi``,
-    ``soc_window_ok`` (every cycle within the SOC window) and ``final_soc_ok`` (every final
-    SOC >= 0.40, thesis 3.2)."""
+    ``soc_window_ok`` (no cycle comes within ``SOC_BOUND_MARGIN`` of a bound of the SOC window:
+    the step never lets the SOC leave it, so reaching a bound is what the thesis calls a
+    violation) and ``final_soc_ok`` (every final SOC >= 0.40, thesis 3.2)."""
     s0 = default_ecms_factor(params) if s0 is None else float(s0)
     grid = [(float(k), float(q)) for k in kps for q in psis]
     if not grid:
@@ -212,8 +214,9 @@ def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int =
         per = {key: np.stack([run[key][j] for run in runs]) for key in runs[0] if key != "pathway"}
         per["pathway"] = {key: np.stack([run["pathway"][key][j] for run in runs]) for key in runs[0]["pathway"]}
         res = summarize_runs(params, cycles, per, name="ecms", info=dict(s0=s0, kp=k, psi_kg_per_event=q))
-        res["soc_window_ok"] = bool(per["soc_min"][0].min() >= float(b.soc_min) - 1e-12
-                                    and per["soc_max"][0].max() <= float(b.soc_max) + 1e-12)
+        # the step never lets the SOC leave the window, so the constraint reads: never at its bounds
+        res["soc_window_ok"] = bool(per["soc_min"][0].min() > float(b.soc_min) + SOC_BOUND_MARGIN
+                                    and per["soc_max"][0].max() < float(b.soc_max) - SOC_BOUND_MARGIN)
         res["final_soc_ok"] = bool(per["soc_final"][0].min() >= 0.40)
         out.append(res)
     return out

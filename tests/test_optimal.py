@@ -117,13 +117,13 @@ class CountingECMS(hevjax.ECMS):
         return super().step(params, state, controller_state, demand)
 
 
-def test_ecms_sweep_traces_once(params):
+def test_ecms_sweep_of_42_traces_once(params):
     cycles = hevjax.batch_cycles(hevjax.load_cycles("nedc,udds"))
     grid = [CountingECMS(s0=jnp.asarray(3.0), kp=jnp.asarray(k), psi=jnp.asarray(q))
-            for k in (1.0, 3.0, 5.0) for q in (0.0, 1e-4, 5e-4)]
+            for k in (0.3, 1.0, 2.0, 3.0, 4.0, 5.0) for q in (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)]
     ECMS_TRACES.clear()
     s = hevjax.simulate_sweep(params, hevjax.stack_controllers(grid), cycles).summary
-    assert len(ECMS_TRACES) == 1 and s.fuel.shape == (9, 2)
+    assert len(ECMS_TRACES) == 1 and s.fuel.shape == (42, 2)
 
 
 def test_cli_calibrate_ecms(tmp_path, capsys):

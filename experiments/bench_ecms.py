@@ -1,0 +1,37 @@
+"""Benchmark: the 42-setting ECMS calibration sweep (`hevjax calibrate ecms` defaults) on random100.
+
+Times ``calibrate_ecms`` (three initial SOCs x one compiled sweep per length bucket)
+twice: the first call includes compilation, the second is the figure after it.
+"""
+
+import os
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import hevjax  # noqa: E402
+from hevjax._study import calibrate_ecms  # noqa: E402
+
+KPS = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0)
+PSIS = (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
+
+
+def main():
+    params = hevjax.load_vehicle()
+    cycles = hevjax.load_random100()
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        calibrate_ecms(params, cycles, KPS, PSIS, s0=2.973)
+        times.append(time.perf_counter() - t0)
+    print(f"machine            {platform.machine()} {os.cpu_count()} cores, {jax.default_backend()}, jax {jax.__version__}")
+    print(f"settings           {len(KPS) * len(PSIS)} x 100 cycles x 3 initial SOCs")
+    print(f"first call s       {times[0]:.2f}")
+    print(f"after compile s    {times[1]:.2f}")
+
+
+if __name__ == "__main__":
+    main()

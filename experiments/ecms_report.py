@@ -1,0 +1,131 @@
+"""ECMS calibration on random100, after thesis 3.2.2 (Figures 3.13, 3.14 and 3.16).
+
+1. One compiled sweep over k_p in {0.3, 1, 2, 3, 4, 5} x psi in {0, 5e-5, 1e-4,
+   2.5e-4, 5e-4, 7.5e-4, 1e-3} (42 settings, three initial SOCs for the
+   SOC-corrected fuel); its slices are the analogues of Figure 3.13 (k_p at
+   psi = 0.0005) and Figure 3.16 (psi at k_p = 1).
+2. The smallest k_p meeting the SOC constraints on all cycles with psi = 0.0005.
+3. Figure 3.14: for each k_p, psi matched per cycle (bisection) to 2 engine
+   events per minute; fuel and final SOC.
+Writes PNGs to ``--out``/figures and prints markdown tables.
+"""
+
+import argparse
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import jax.numpy as jnp  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import hevjax  # noqa: E402
+from hevjax._study import calibrate_ecms  # noqa: E402
+
+KPS = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0)
+PSIS = (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", default="docs")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    params = hevjax.load_vehicle()
+    cycles = hevjax.load_random100()
+    s0 = hevjax.default_ecms_factor(params)
+    print(f"s0 (mean PMP-equivalent factor, 17 reference cycles): {s0:.4f}\n")
+
+    t0 = time.perf_counter()
+    grid = calibrate_ecms(params, cycles, KPS, PSIS, s0=s0)
+    sweep_s = time.perf_counter() - t0
+    table = {(r["kp"], r["psi_kg_per_event"]): r for r in grid}
+    print(f"42-setting sweep x 3 initial SOCs: {sweep_s:.1f} s (compilation included)\n")
+    print("| k_p | psi kg/event | l/100km | corrected | events/min | final SOC mean | final SOC min | "
+          "SOC min | SOC max | window ok | final >= 0.40 |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in grid:
+        print(f"| {r['kp']:g} | {r['psi_kg_per_event']:g} | {r['fuel_l_per_100km']:.3f} | "
+              f"{r['fuel_l_per_100km_corrected']:.3f} | {r['engine_events_per_min']:.2f} | {r['final_soc_mean']:.3f} | "
+              f"{r['final_soc_min']:.3f} | {r['soc_min']:.3f} | {r['soc_max']:.3f} | {r['soc_window_ok']} | "
+              f"{r['final_soc_ok']} |")
+    kp_min = {}
+    for q in (5e-4, 2.5e-4):
+        ok = [k for k in KPS if table[(k, q)]["soc_window_ok"] and table[(k, q)]["final_soc_ok"]]
+        kp_min[q] = min(ok) if ok else None
+        print(f"\nsmallest k_p meeting the SOC constraints (no cycle at a SOC bound, every final SOC >= 0.40) "
+              f"with psi = {q:g}: {kp_min[q]}")
+    print()
+
+    matched = []
+    for k in KPS:
+        target = 2.0 * np.array([c.duration for c in cycles]) / 60.0
+        m = hevjax.match_psi(params, cycles, np.round(target), s0=s0, kp=k)
+        ctrl = hevjax.ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), k), psi=jnp.asarray(m["psi"]))
+        s = hevjax.simulate_cycles(params, ctrl, cycles, per_cycle=True, bucket_steps=1200)
+        fuel = float(hevjax.fuel_l_per_100km(params, s.fuel.sum(), s.distance.sum()))
+        ev = float(s.engine_events.sum() / (s.duration.sum() / 60))
+        matched.append(dict(kp=k, fuel_l_per_100km=fuel, events_per_min=ev, final_soc_mean=float(s.soc_final.mean()),
+                            reachable=int(m["reachable"].sum()), matched=int(m["matched"].sum())))
+    print("| k_p | l/100km (raw) | events/min | final SOC mean | target reachable | matched within 1 event |")
+    print("|---|---|---|---|---|---|")
+    for r in matched:
+        print(f"| {r['kp']:g} | {r['fuel_l_per_100km']:.3f} | {r['events_per_min']:.2f} | {r['final_soc_mean']:.3f} | "
+              f"{r['reachable']}/100 | {r['matched']}/100 |")
+
+    fig_dir = os.path.join(args.out, "figures")
+    fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
+    rows = [table[(k, 5e-4)] for k in KPS]
+    ax[0].plot(KPS, [r["fuel_l_per_100km_corrected"] for r in rows], "o-")
+    ax[0].set(xlabel="k_p", ylabel="fuel, l/100 km (SOC-corrected)")
+    ax[1].plot(KPS, [r["engine_events_per_min"] for r in rows], "o-")
+    ax[1].set(xlabel="k_p", ylabel="engine events per minute")
+    ax[2].plot(KPS, [100 * r["final_soc_mean"] for r in rows], "o-", label="mean")
+    ax[2].plot(KPS, [100 * r["final_soc_min"] for r in rows], "s--", label="min")
+    ax[2].set(xlabel="k_p", ylabel="final SOC, %")
+    ax[2].legend()
+    fig.suptitle("ECMS on random100, psi = 0.0005 kg per event (thesis Fig. 3.13)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    hevjax._io.save_figure(fig, os.path.join(fig_dir, "ecms_kp.png"))
+
+    fig, ax = plt.subplots(1, 2, figsize=(8.5, 3.4))
+    ax[0].plot(KPS, [r["fuel_l_per_100km"] for r in matched], "o-")
+    ax[0].set(xlabel="k_p", ylabel="fuel, l/100 km")
+    ax[1].plot(KPS, [100 * r["final_soc_mean"] for r in matched], "o-")
+    ax[1].set(xlabel="k_p", ylabel="mean final SOC, %")
+    fig.suptitle("ECMS on random100, psi matched per cycle to 2 events/min (thesis Fig. 3.14)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    hevjax._io.save_figure(fig, os.path.join(fig_dir, "ecms_kp_matched.png"))
+
+    fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
+    rows = [table[(1.0, q)] for q in PSIS]
+    ax[0].plot(PSIS, [r["fuel_l_per_100km_corrected"] for r in rows], "o-")
+    ax[0].set(xlabel="psi, kg per event", ylabel="fuel, l/100 km (SOC-corrected)")
+    ax[1].plot(PSIS, [r["engine_events_per_min"] for r in rows], "o-")
+    ax[1].set(xlabel="psi, kg per event", ylabel="engine events per minute")
+    ax[2].plot(PSIS, [100 * r["final_soc_mean"] for r in rows], "o-")
+    ax[2].set(xlabel="psi, kg per event", ylabel="mean final SOC, %")
+    fig.suptitle("ECMS on random100, k_p = 1 (thesis Fig. 3.16)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    hevjax._io.save_figure(fig, os.path.join(fig_dir, "ecms_psi.png"))
+    print(f"\nfigures written to {fig_dir}: ecms_kp.png, ecms_kp_matched.png, ecms_psi.png")
+    if args.json:
+        hevjax._io.write_json(args.json, dict(s0=s0, sweep_s=sweep_s, kp_min={str(k): v for k, v in kp_min.items()},
+                                              grid=[{k: v for k, v in r.items() if k != "per_cycle"} for r in grid],
+                                              matched=matched))
+
+
+if __name__ == "__main__":
+    main()
