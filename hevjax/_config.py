@@ -375,6 +375,18 @@ def _read_yaml(path: pathlib.Path) -> Any:
     return raw
 
 
+def _read_source(source, default, who: str):
+    """``(raw mapping, label, folder for relative paths)`` from a path, a dict or None (``default()``)."""
+    if source is None:
+        source = default()
+    if isinstance(source, Mapping):
+        return source, "<dict>", None
+    if isinstance(source, (str, pathlib.Path)):
+        path = pathlib.Path(source).expanduser()
+        return _read_yaml(path), str(path), path.parent
+    raise TypeError(f"{who}: source must be a path, a dict or None, got {type(source).__name__}")
+
+
 def load_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) -> VehicleSpec:
     """Load and validate a vehicle config, converting every value to SI.
 
@@ -385,15 +397,7 @@ def load_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) ->
     Raises ``ValueError`` naming the offending dotted key, its value and what is
     allowed.
     """
-    if source is None:
-        source = default_config_path()
-    if isinstance(source, Mapping):
-        raw, label, base_dir = source, "<dict>", None
-    elif isinstance(source, (str, pathlib.Path)):
-        path = pathlib.Path(source).expanduser()
-        raw, label, base_dir = _read_yaml(path), str(path), path.parent
-    else:
-        raise TypeError(f"load_config: source must be a path, a dict or None, got {type(source).__name__}")
+    raw, label, base_dir = _read_source(source, default_config_path, "load_config")
 
     for k in raw:
         if k not in _TOP_KEYS:
@@ -470,15 +474,7 @@ def default_strategies_path() -> pathlib.Path:
 
 def load_strategy_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) -> StrategiesSpec:
     """Load and validate the strategies' calibration config (YAML path, dict, or ``None``: shipped)."""
-    if source is None:
-        source = default_strategies_path()
-    if isinstance(source, Mapping):
-        raw, label = source, "<dict>"
-    elif isinstance(source, (str, pathlib.Path)):
-        path = pathlib.Path(source).expanduser()
-        raw, label = _read_yaml(path), str(path)
-    else:
-        raise TypeError(f"load_strategy_config: source must be a path, a dict or None, got {type(source).__name__}")
+    raw, label, _ = _read_source(source, default_strategies_path, "load_strategy_config")
     for k in raw:
         if k not in _STRATEGY_SCHEMA:
             raise ValueError(f"{k}: unknown section (value {raw[k]!r}); allowed: {', '.join(_STRATEGY_SCHEMA)}")

@@ -61,9 +61,15 @@ def admissible(status, full, impossible) -> jax.Array:
     return (status == 0) | (impossible & (status == _UNMET) & full)
 
 
-def _pick(score, ok):
-    """Index of the best admissible candidate; 0 (engine off) when none is."""
-    return jnp.where(ok.any(), jnp.argmin(jnp.where(ok, score, jnp.inf)), 0)
+def _minimise(params, state, demand, n_torques, score) -> Control:
+    """The admissible candidate of :func:`hevjax.engine_candidates` with the lowest
+    ``score(results, controls)``; engine off when none is admissible."""
+    controls = engine_candidates(params, demand, n_torques)
+    r = evaluate_candidates(params, state, controls, demand)
+    full = jnp.arange(n_torques + 1) == n_torques
+    ok = admissible(r.status, full, demand_impossible(params, demand, n_torques))
+    i = jnp.where(ok.any(), jnp.argmin(jnp.where(ok, score(r, controls), jnp.inf)), 0)
+    return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
 
 
 class PMP(AbstractController):
@@ -73,12 +79,10 @@ class PMP(AbstractController):
     n_torques: int = eqx.field(static=True, default=41)
 
     def step(self, params, state, controller_state, demand):
-        controls = engine_candidates(params, demand, self.n_torques)
-        r = evaluate_candidates(params, state, controls, demand)
-        h = r.fuel + self.costate * (r.soc - state.soc)
-        full = jnp.arange(self.n_torques + 1) == self.n_torques
-        i = _pick(h, admissible(r.status, full, demand_impossible(params, demand, self.n_torques)))
-        return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), controller_state
+        def hamiltonian(r, controls):
+            return r.fuel + self.costate * (r.soc - state.soc)
+
+        return _minimise(params, state, demand, self.n_torques, hamiltonian), controller_state
 
 
 class Replay(AbstractController):
@@ -258,15 +262,14 @@ class ECMS(AbstractController):
     n_torques: int = eqx.field(static=True, default=41)
 
     def step(self, params, state, controller_state, demand):
-        controls = engine_candidates(params, demand, self.n_torques)
-        r = evaluate_candidates(params, state, controls, demand)
         s = self.s0 - self.kp * (state.soc - params.soc_target)
-        event = (controls.engine_on != state.engine_on).astype(r.fuel.dtype)
-        chemical = r.open_circuit_voltage * soc_derivative_current(params.battery, r.battery_current)
-        h = r.fuel + self.psi * event + s * chemical * params.time_step / params.fuel_lhv
-        full = jnp.arange(self.n_torques + 1) == self.n_torques
-        i = _pick(h, admissible(r.status, full, demand_impossible(params, demand, self.n_torques)))
-        return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), controller_state
+
+        def equivalent_fuel(r, controls):
+            event = (controls.engine_on != state.engine_on).astype(r.fuel.dtype)
+            chemical = r.open_circuit_voltage * soc_derivative_current(params.battery, r.battery_current)
+            return r.fuel + self.psi * event + s * chemical * params.time_step / params.fuel_lhv
+
+        return _minimise(params, state, demand, self.n_torques, equivalent_fuel), controller_state
 
 
 def default_ecms_factor(params, cycles=None) -> float:
