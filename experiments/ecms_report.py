@@ -4,7 +4,8 @@
    2.5e-4, 5e-4, 7.5e-4, 1e-3} (42 settings, three initial SOCs for the
    SOC-corrected fuel); its slices are the analogues of Figure 3.13 (k_p at
    psi = 0.0005) and Figure 3.16 (psi at k_p = 1).
-2. The smallest k_p meeting the SOC constraints on all cycles with psi = 0.0005.
+2. The smallest k_p meeting the SOC constraints on all cycles with psi = 0.0005,
+   on the grid and on a finer k_p grid beyond it (KPS_FINE).
 3. Figure 3.14: for each k_p, psi matched per cycle (bisection) to 2 engine
    events per minute; fuel and final SOC.
 Writes PNGs to ``--out``/figures and prints markdown tables.
@@ -29,6 +30,7 @@ import hevjax  # noqa: E402
 from hevjax._study import calibrate_ecms  # noqa: E402
 
 KPS = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0)
+KPS_FINE = (5.5, 6.0, 7.0, 8.0, 10.0)
 PSIS = (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
 
 
@@ -61,6 +63,18 @@ def main():
         kp_min[q] = min(ok) if ok else None
         print(f"\nsmallest k_p meeting the SOC constraints (no cycle at a SOC bound, every final SOC >= 0.40) "
               f"with psi = {q:g}: {kp_min[q]}")
+    fine = calibrate_ecms(params, cycles, KPS_FINE, (5e-4,), s0=s0)
+    print("\nbeyond the grid, psi = 0.0005:\n")
+    print("| k_p | l/100km | corrected | events/min | final SOC min | SOC max | window ok | final >= 0.40 |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in fine:
+        print(f"| {r['kp']:g} | {r['fuel_l_per_100km']:.3f} | {r['fuel_l_per_100km_corrected']:.3f} | "
+              f"{r['engine_events_per_min']:.2f} | {r['final_soc_min']:.3f} | {r['soc_max']:.3f} | "
+              f"{r['soc_window_ok']} | {r['final_soc_ok']} |")
+    if kp_min[5e-4] is None:
+        ok = [r["kp"] for r in fine if r["soc_window_ok"] and r["final_soc_ok"]]
+        kp_min["5e-4 (finer grid)"] = min(ok) if ok else None
+        print(f"\nsmallest k_p with psi = 0.0005 on the finer grid {KPS_FINE}: {kp_min['5e-4 (finer grid)']}")
     print()
 
     matched = []
@@ -72,12 +86,23 @@ def main():
         fuel = float(hevjax.fuel_l_per_100km(params, s.fuel.sum(), s.distance.sum()))
         ev = float(s.engine_events.sum() / (s.duration.sum() / 60))
         matched.append(dict(kp=k, fuel_l_per_100km=fuel, events_per_min=ev, final_soc_mean=float(s.soc_final.mean()),
-                            reachable=int(m["reachable"].sum()), matched=int(m["matched"].sum())))
-    print("| k_p | l/100km (raw) | events/min | final SOC mean | target reachable | matched within 1 event |")
-    print("|---|---|---|---|---|---|")
+                            in_range=int(m["in_range"].sum()), jump=int(m["jump"].sum()),
+                            reachable=int(m["reachable"].sum()), matched=int(m["matched"].sum()),
+                            matched_reachable=int((m["matched"] & m["reachable"]).sum()),
+                            jumps=[dict(cycle=cycles[i].name, target=float(np.round(target[i])),
+                                        psi=float(m["jump_psi"][i]), events_either_side=m["jump_events"][i].tolist())
+                                   for i in np.flatnonzero(m["jump"])]))
+    print("| k_p | l/100km (raw) | events/min | final SOC mean | target in range | jump across target | "
+          "reachable | matched within 1 event | matched of reachable |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in matched:
         print(f"| {r['kp']:g} | {r['fuel_l_per_100km']:.3f} | {r['events_per_min']:.2f} | {r['final_soc_mean']:.3f} | "
-              f"{r['reachable']}/100 | {r['matched']}/100 |")
+              f"{r['in_range']}/100 | {r['jump']} | {r['reachable']} | {r['matched']}/100 | "
+              f"{r['matched_reachable']}/{r['reachable']} |")
+    for r in matched:
+        for j in r["jumps"]:
+            print(f"k_p {r['kp']:g}: {j['cycle']} target {j['target']:g}: the count jumps "
+                  f"{j['events_either_side'][0]:g} -> {j['events_either_side'][1]:g} at psi = {j['psi']:.6g}")
 
     fig_dir = os.path.join(args.out, "figures")
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))

@@ -282,13 +282,26 @@ def default_ecms_factor(params, cycles=None) -> float:
 
 
 def match_psi(params, cycles: list, target_events, *, s0: float, kp: float, n_torques: int = 41,
-              psi_range=(1e-7, 1e-2), iterations: int = 20, bucket_steps: int = 1200, progress=None) -> dict:
+              psi_range=(1e-7, 1e-2), grid_points: int = 12, iterations: int = 16, jump_tolerance: float = 1e-4,
+              bucket_steps: int = 1200, progress=None) -> dict:
     """Per cycle, the ECMS event cost psi that gives ``target_events`` engine events (thesis 3.2.2).
 
-    Bisection on log(psi) vectorised over cycles, a fixed number of iterations; psi = 0
-    (unconstrained) is the upper end of the event count. ``reachable``: the target lies
-    between the event counts at psi = 0 and at ``psi_range[1]``; ``matched``: the count is
-    within one event of the target. Returns NumPy arrays per cycle.
+    The event count is a step function of psi, not always monotone: a single decision that
+    flips at some psi changes the SOC trajectory from there on, and with it the count by
+    more than two events. The search therefore (1) evaluates ``grid_points`` log-spaced psi
+    in ``psi_range``, (2) brackets the target per cycle between the last grid psi above it and
+    the next one, (3) bisects ``iterations`` times on log psi inside the bracket, vectorised
+    over cycles, and (4) keeps the evaluated psi (psi = 0 included) whose count is closest to
+    the target. Each evaluation is one compiled run over every cycle.
+
+    Returns NumPy arrays per cycle:
+
+    * ``psi`` [kg/event] and ``events``: the chosen value and its event count;
+    * ``in_range``: the target lies between the counts at psi = 0 and at ``psi_range[1]``;
+    * ``jump``: in range, but the count jumps across the target inside a bracket narrower
+      than ``jump_tolerance`` (relative) — no psi there gives the target, so it is
+      unreachable by psi (``jump_psi`` is that psi, ``jump_events`` the counts either side);
+    * ``reachable`` = ``in_range & ~jump``; ``matched``: within one event of the target.
     """
     from ._simulate import simulate_cycles
 
@@ -296,27 +309,61 @@ def match_psi(params, cycles: list, target_events, *, s0: float, kp: float, n_to
     n = len(cycles)
     if target.shape != (n,):
         raise ValueError(f"target_events has shape {target.shape}; allowed: one value per cycle ({n},)")
+    if not (0 < psi_range[0] < psi_range[1]):
+        raise ValueError(f"psi_range {psi_range!r}; allowed: 0 < low < high (kg per event)")
+    if grid_points < 2:
+        raise ValueError(f"grid_points {grid_points}; allowed: an integer >= 2")
 
     def events(psi):
         ctrl = ECMS(s0=jnp.full(n, s0), kp=jnp.full(n, kp), psi=jnp.asarray(psi, float), n_torques=n_torques)
         s = simulate_cycles(params, ctrl, cycles, per_cycle=True, bucket_steps=bucket_steps)
         return np.asarray(s.engine_events, float)
 
-    e_free = events(np.zeros(n))
-    lo, hi = np.full(n, np.log(psi_range[0])), np.full(n, np.log(psi_range[1]))
-    e_lo, e_hi = events(np.exp(lo)), events(np.exp(hi))
-    reachable = (target <= e_free) & (target >= e_hi)
+    return _search_psi(events, target, psi_range, grid_points, iterations, jump_tolerance, progress)
+
+
+def _search_psi(events, target, psi_range, grid_points, iterations, jump_tolerance, progress=None) -> dict:
+    """The search of :func:`match_psi` for any ``events(psi (n,)) -> counts (n,)``."""
+    n = target.shape[0]
+    rows = np.arange(n)
+    total = 1 + grid_points + iterations
+    tried_psi, tried_events = [np.zeros(n)], [events(np.zeros(n))]
+    grid = np.log(np.geomspace(psi_range[0], psi_range[1], grid_points))
+    grid_events = []
+    for i, g in enumerate(grid):
+        grid_events.append(events(np.full(n, np.exp(g))))
+        tried_psi.append(np.full(n, np.exp(g)))
+        tried_events.append(grid_events[-1])
+        if progress is not None:
+            progress(i + 2, total)
+    grid_events = np.stack(grid_events)                     # (grid, cycle)
+    e_free, e_max = tried_events[0], grid_events[-1]
+    in_range = (target <= e_free) & (target >= e_max)
+    # bracket: the first grid point whose count is at or below the target, and the one before it
+    at_or_below = grid_events <= target
+    first = np.where(at_or_below.any(0), np.argmax(at_or_below, axis=0), grid_points - 1)
+    hi = grid[first]
+    lo = np.where(first > 0, grid[np.maximum(first - 1, 0)], np.log(psi_range[0]) - 1.0)
+    e_lo = np.where(first > 0, grid_events[np.maximum(first - 1, 0), rows], e_free)
+    e_hi = grid_events[first, rows]
     for it in range(iterations):
         mid = 0.5 * (lo + hi)
         e_mid = events(np.exp(mid))
-        too_many = e_mid > target
-        lo, e_lo = np.where(too_many, mid, lo), np.where(too_many, e_mid, e_lo)
-        hi, e_hi = np.where(too_many, hi, mid), np.where(too_many, e_hi, e_mid)
+        tried_psi.append(np.exp(mid))
+        tried_events.append(e_mid)
+        above = e_mid > target
+        lo, e_lo = np.where(above, mid, lo), np.where(above, e_mid, e_lo)
+        hi, e_hi = np.where(above, hi, mid), np.where(above, e_hi, e_mid)
         if progress is not None:
-            progress(it + 1, iterations)
-    candidates = np.stack([np.zeros(n), np.exp(lo), np.exp(hi)])
-    counts = np.stack([e_free, e_lo, e_hi])
-    best = np.argmin(np.abs(counts - target), axis=0)
-    psi = candidates[best, np.arange(n)]
-    got = counts[best, np.arange(n)]
-    return dict(psi=psi, events=got, reachable=reachable, matched=np.abs(got - target) <= 1.0)
+            progress(grid_points + 2 + it, total)
+    tried_psi, tried_events = np.stack(tried_psi), np.stack(tried_events)
+    miss = np.abs(tried_events - target)
+    best = np.argmin(miss + 1e-9 * tried_psi, axis=0)      # ties: the smallest psi
+    got = tried_events[best, rows]
+    matched = np.abs(got - target) <= 1.0
+    narrow = (hi - lo) <= np.log1p(jump_tolerance)
+    jump = in_range & ~matched & narrow & (e_lo > target + 1) & (e_hi < target - 1)
+    return dict(psi=tried_psi[best, rows], events=got, in_range=in_range, jump=jump,
+                jump_psi=np.where(jump, np.exp(0.5 * (lo + hi)), np.nan),
+                jump_events=np.stack([np.where(jump, e_lo, np.nan), np.where(jump, e_hi, np.nan)], axis=-1),
+                reachable=in_range & ~jump, matched=matched)

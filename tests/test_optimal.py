@@ -178,3 +178,42 @@ def test_raising_psi_never_raises_events(params, wltc_batch, a, b, zero):
     s = _pair(params, wltc_batch, (3.0, 3.0), (0.0 if zero else lo, hi))
     events = np.asarray(s.engine_events[:, 0])
     assert events[1] <= events[0]
+
+
+def _synthetic_counts(jump_at=None):
+    """Events falling by 2 per halving step of log psi, optionally with a jump of 10 at ``jump_at``."""
+    def events(psi):
+        psi = np.asarray(psi, float)
+        base = np.where(psi > 0, 2.0 * np.floor(np.clip(-np.log(np.maximum(psi, 1e-300)) - 4.0, 0.0, 20.0)), 40.0)
+        if jump_at is not None:
+            base = np.where(psi > jump_at, np.minimum(base, 10.0), np.maximum(base, 20.0) * (psi > 0) + 40.0 * (psi <= 0))
+        return base
+    return events
+
+
+def test_psi_search_on_a_step_function_matches_every_target():
+    from hevjax._optimal import _search_psi
+
+    target = np.array([3.0, 7.0, 12.0, 20.0, 23.0])
+    r = _search_psi(_synthetic_counts(), target, (1e-7, 1e-2), 12, 16, 1e-4)
+    assert np.all(r["in_range"]) and np.all(r["reachable"]) and not np.any(r["jump"])
+    assert np.all(np.abs(r["events"] - target) <= 1), r["events"]
+
+
+def test_psi_search_flags_a_jump_across_the_target_as_unreachable():
+    from hevjax._optimal import _search_psi
+
+    target = np.array([15.0, 8.0])        # 15 lies inside the jump 20 -> 10; 8 below it is reachable
+    r = _search_psi(_synthetic_counts(jump_at=3e-5), target, (1e-7, 1e-2), 12, 16, 1e-4)
+    assert r["in_range"].tolist() == [True, True]
+    assert r["jump"].tolist() == [True, False] and r["reachable"].tolist() == [False, True]
+    assert abs(r["jump_psi"][0] / 3e-5 - 1) < 1e-4 and r["jump_events"][0].tolist() == [20.0, 10.0]
+    assert np.abs(r["events"][1] - 8) <= 1
+
+
+def test_psi_matching_rejects_bad_arguments(params):
+    cycles = hevjax.load_cycles("nedc")
+    with pytest.raises(ValueError, match=r"target_events has shape \(2,\); allowed: one value per cycle \(1,\)"):
+        hevjax.match_psi(params, cycles, [1, 2], s0=3.0, kp=3.0)
+    with pytest.raises(ValueError, match=r"psi_range \(0.0, 0.001\); allowed: 0 < low < high"):
+        hevjax.match_psi(params, cycles, [4], s0=3.0, kp=3.0, psi_range=(0.0, 1e-3))

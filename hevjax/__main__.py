@@ -1,0 +1,7 @@
+"""``python -m hevjax``: the ``hevjax`` command."""
+
+import sys
+
+from ._cli import main
+
+sys.exit(main())
