@@ -13,3 +13,12 @@ ecms:                              # adaptive ECMS, thesis 2.34-2.38: s_k = s0 -
   kp: 3.0                          # per unit SOC (SOC as a fraction)
   psi_kg_per_event: 0.0            # engine-event cost; 0 = unconstrained ECMS
   torques: 41                      # engine-torque candidates per step (plus engine off)
+
+sdp:                               # stochastic dynamic programming, thesis 2.39-2.41 (hevjax sdp solve)
+  alpha_kg: 10.0                   # terminal cost alpha (x - 0.50)^2 at key-off, kg per unit SOC^2
+  beta_kg_per_event: 0.0005        # engine-event cost in the stage cost
+  soc_points: 41                   # SOC grid over the window [0.30, 0.70]
+  speed_step_m_s: 1.0              # speed grid 0 .. top speed of the reference cycles
+  acceleration_step_m_s2: 0.25
+  acceleration_limit_m_s2: 4.0     # acceleration grid -4 .. 4 m/s^2
+  torques: 21                      # engine-torque candidates (plus engine off)

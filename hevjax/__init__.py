@@ -43,6 +43,20 @@ from ._generate import (
     write_cycle_set,
 )
 from ._markov import DriverModel, fit_driver_model, load_driver_model, save_driver_model
+from ._policy_iteration import AbstractMDP, PIResult, PISolution, TabularMDP, evaluate_policy, policy_iteration
+from ._sdp import (
+    SDP,
+    HybridSDP,
+    SDPGrid,
+    SDPMap,
+    build_sdp,
+    cached_sdp_map,
+    load_sdp_map,
+    model_gear,
+    save_sdp_map,
+    sdp_grid,
+    sdp_solve,
+)
 from ._params import Battery, Chassis, Engine, Motor, Transmission, VehicleParams, load_vehicle, params_from_spec
 from ._powertrain import (
     Control,

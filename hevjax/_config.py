@@ -442,9 +442,23 @@ class EcmsSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class SdpSpec:
+    """Stochastic dynamic programming (thesis 2.39-2.41): weights and grid of the map."""
+
+    alpha: float  # kg per unit SOC^2 (terminal cost alpha (x - 0.50)^2 at key-off)
+    beta: float  # kg per engine event
+    soc_points: int  # SOC grid over the window
+    speed_step: float  # m/s
+    acceleration_step: float  # m/s^2
+    acceleration_limit: float  # m/s^2, grid spans -limit..limit
+    torques: int  # engine-torque candidates (plus engine off)
+
+
+@dataclasses.dataclass(frozen=True)
 class StrategiesSpec:
     heuristic: HeuristicSpec
     ecms: EcmsSpec
+    sdp: SdpSpec
     source: str
 
 
@@ -462,6 +476,15 @@ _STRATEGY_SCHEMA = {
         "equivalence_factor": ("s0", "auto", 1.0, "pos"),
         "kp": ("kp", "num", 1.0, "nonneg"),
         "psi_kg_per_event": ("psi", "num", 1.0, "nonneg"),
+        "torques": ("torques", "int", 1, "pos"),
+    }),
+    "sdp": (SdpSpec, {
+        "alpha_kg": ("alpha", "num", 1.0, "nonneg"),
+        "beta_kg_per_event": ("beta", "num", 1.0, "nonneg"),
+        "soc_points": ("soc_points", "int", 1, "pos"),
+        "speed_step_m_s": ("speed_step", "num", 1.0, "pos"),
+        "acceleration_step_m_s2": ("acceleration_step", "num", 1.0, "pos"),
+        "acceleration_limit_m_s2": ("acceleration_limit", "num", 1.0, "pos"),
         "torques": ("torques", "int", 1, "pos"),
     }),
 }
@@ -485,4 +508,6 @@ def load_strategy_config(source: str | pathlib.Path | Mapping[str, Any] | None =
     h = raw["heuristic"]
     if not h["soc_low"] < h["soc_high"]:
         raise ValueError(f"heuristic.soc_low = {h['soc_low']!r}: must be < heuristic.soc_high = {h['soc_high']!r}")
+    if raw["sdp"]["soc_points"] < 3:
+        raise ValueError(f"sdp.soc_points = {raw['sdp']['soc_points']!r}; allowed: an integer >= 3")
     return StrategiesSpec(**sections, source=label)

@@ -1,0 +1,565 @@
+"""Stochastic dynamic programming (thesis 2.3.5, 2.39-2.41, 3.2.1).
+
+The driver is the Markov chain of :class:`hevjax.DriverModel`; the problem is an
+infinite-horizon stochastic shortest path over the state ``(x, v, a, e)`` (SOC,
+speed m/s, acceleration m/s^2 of the coming step, engine state), solved off-line
+by policy iteration (:func:`hevjax.policy_iteration`) into a time-invariant map
+``u*(x, v, a, e)`` that the :class:`SDP` controller reads on-line.
+
+Model of one step from ``(x, v, a, e)`` with control ``u`` (engine off, or one of
+``n_torques`` engine torques on ``[0, T_max]``, :func:`hevjax.engine_candidates`):
+
+* the powertrain step at the demand ``(v, a)`` on flat road, in the gear of
+  :func:`model_gear` (the shift law has a memory the map cannot carry: the lowest
+  gear below its up-shift speed when accelerating, the highest above its
+  down-shift speed otherwise; neutral at standstill), gives the fuel and ``x'``;
+* stage cost ``fuel + beta (e' - e)^2`` (thesis 2.39), ``e'`` = engine on;
+* ``v' = v + a dt`` (``a`` is first limited to ``-v/dt``: a grid state cannot
+  reverse). If ``v' = 0`` the car is stopped: the key goes off with the model's
+  per-second probability ``p_off``, ending the trip with the terminal cost
+  ``alpha (x' - x_target)^2`` (thesis 2.40); otherwise it takes off (the
+  log-normal launch law) or stays. If ``v' > 0``,
+  ``a' ~ P(a' | v, a)`` of the model's nearest node, binned on the SDP grid;
+* the cost-to-go at ``(x', v')`` is interpolated linearly between grid nodes.
+
+Controls with any Status bit (SOC window, component limits) are inadmissible;
+where the wheel demand cannot be met at all the full-torque control is admitted
+with the demand unmet (as in DP and PMP); a state with no admissible control keeps
+its least-violating one (the smallest SOC overshoot), and such states are counted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.special as jsp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._control import AbstractController
+from ._io import write_atomic_bytes
+from ._markov import DriverModel
+from ._optimal import _UNMET, admissible
+from ._policy_iteration import AbstractMDP, PISolution, policy_iteration
+from ._powertrain import Control, Demand, PowertrainState, engine_candidates, evaluate_candidates, step
+
+MAP_FORMAT = "hevjax.SDPMap/1"
+SDP_GMRES_RESTART = 40  # Krylov dimension of one GMRES cycle in a policy evaluation
+SDP_GMRES_CYCLES = 6  # GMRES cycles at most per evaluation
+
+
+class SDPGrid(eqx.Module):
+    """State grids: ``soc`` (fraction), ``speed`` (m/s, from 0), ``acceleration`` (m/s^2, around 0).
+
+    Uniform SOC and speed grids; the acceleration grid must contain 0."""
+
+    soc: Float[Array, " nx"]
+    speed: Float[Array, " nv"]
+    acceleration: Float[Array, " na"]
+
+    @property
+    def shape(self):
+        return (self.soc.shape[0], self.speed.shape[0], self.acceleration.shape[0], 2)
+
+
+def sdp_grid(params, *, n_soc: int = 41, top_speed: float | None = None, speed_step: float = 1.0,
+             acceleration_step: float = 0.25, acceleration_limit: float = 4.0) -> SDPGrid:
+    """The SDP grid: ``n_soc`` points over the SOC window; speeds 0..``top_speed`` (m/s;
+    default the top speed of the reference cycles, rounded up) in ``speed_step``;
+    accelerations ``-limit..limit`` in ``acceleration_step``."""
+    if int(n_soc) < 3:
+        raise ValueError(f"n_soc {n_soc}; allowed: an integer >= 3")
+    for name, value in (("speed_step", speed_step), ("acceleration_step", acceleration_step),
+                        ("acceleration_limit", acceleration_limit)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} {value!r}; allowed: a positive number")
+    if top_speed is None:
+        from ._cycles import reference_cycles
+
+        top_speed = max(float(np.max(c.speed)) for c in reference_cycles())
+    if not (np.isfinite(top_speed) and top_speed > speed_step):
+        raise ValueError(f"top_speed {top_speed!r} m/s; allowed: a number above speed_step ({speed_step})")
+    n_v = int(math.ceil(top_speed / speed_step - 1e-9)) + 1
+    n_a = int(round(acceleration_limit / acceleration_step))
+    soc = np.linspace(float(params.battery.soc_min), float(params.battery.soc_max), int(n_soc))
+    return SDPGrid(soc=jnp.asarray(soc), speed=jnp.asarray(np.arange(n_v) * speed_step),
+                   acceleration=jnp.asarray(np.arange(-n_a, n_a + 1) * acceleration_step))
+
+
+def model_gear(params, speed, acceleration):
+    """Memoryless gear of the SDP model (see the module docstring); int32, 0 = neutral."""
+    t = params.transmission
+    n = t.gear_ratios.shape[0]
+    w = speed / params.chassis.wheel_radius * t.gear_ratios * t.differential_ratio   # per gear, rad/s
+    g = jnp.arange(1, n + 1)
+    below_up = (w <= t.shift_up_speed) | (g == n)
+    above_down = (w >= t.shift_down_speed) | (g == 1)
+    lowest = jnp.min(jnp.where(below_up, g, n))
+    highest = jnp.max(jnp.where(above_down, g, 1))
+    gear = jnp.where(acceleration > 0, lowest, highest)
+    return jnp.where(speed > 0, gear, jnp.where(acceleration > 0, 1, 0)).astype(jnp.int32)
+
+
+def grid_demand(params, speed, acceleration) -> Demand:
+    """The :class:`Demand` of the grid state ``(v, a)``: flat road, ``a >= -v/dt``, :func:`model_gear`."""
+    a = jnp.maximum(acceleration, -speed / params.time_step)
+    return Demand(speed=speed, acceleration=a, slope=jnp.zeros_like(speed), gear=model_gear(params, speed, a))
+
+
+def _normal_cells(edges, mean, std):
+    z = (edges - mean[..., None]) / std[..., None]
+    cdf = 0.5 * (1 + jsp.erf(z / math.sqrt(2)))
+    zeros = jnp.zeros(cdf.shape[:-1] + (1,), cdf.dtype)
+    return jnp.diff(jnp.concatenate([zeros, cdf, jnp.ones_like(zeros)], axis=-1), axis=-1)
+
+
+def grid_transitions(model: DriverModel, grid: SDPGrid):
+    """Driver transitions on the SDP grid.
+
+    Returns ``moving[v, a, a']`` (P(a' | v, a) of the model's nearest node, binned on the
+    grid's cells; rows sum to 1), ``launch[a']`` (a' given a stop that does not end the
+    trip: stay at 0 or take off; sums to 1) and ``key_off`` (per stop-second).
+    """
+    a = grid.acceleration
+    edges = 0.5 * (a[1:] + a[:-1])
+    iv, ia = jax.vmap(jax.vmap(model.node, in_axes=(None, 0)), in_axes=(0, None))(grid.speed, a)
+    cells = _normal_cells(edges, model.mean[iv, ia], model.std[iv, ia])
+    zero = jnp.argmin(jnp.abs(a))
+    hold = jnp.zeros_like(a).at[zero].set(1.0)
+    p = model.hold_probability[iv, ia][..., None]
+    moving = (1 - p) * cells + p * hold
+    # launch: log-normal take-off acceleration, on cells above 0
+    pos_edges = jnp.maximum(edges, 1e-12)
+    cdf = 0.5 * (1 + jsp.erf((jnp.log(pos_edges) - model.launch_log_mean) / (model.launch_log_std * math.sqrt(2))))
+    cdf = jnp.where(edges > 0, cdf, 0.0)
+    take = jnp.diff(jnp.concatenate([jnp.zeros(1, cdf.dtype), cdf, jnp.ones(1, cdf.dtype)]))
+    take = take.at[zero + 1].add(take[: zero + 1].sum()).at[: zero + 1].set(0.0)  # launches are > 0
+    stay_share = 1 - model.key_off_probability - model.take_off_probability
+    launch = (model.take_off_probability * take + stay_share * hold) / (1 - model.key_off_probability)
+    return moving, launch, model.key_off_probability
+
+
+class StageTables(eqx.Module):
+    """Per grid state ``(x, v, a)`` and control ``u`` (index into :func:`hevjax.engine_candidates`)."""
+
+    fuel: Float[Array, "nx nv na nu"]  # kg over the step
+    soc_next: Float[Array, "nx nv na nu"]  # within the window for admissible controls
+    admissible: Bool[Array, "nx nv na nu"]
+    fallback: Bool[Array, "nx nv na"]  # no admissible control: the least-violating one kept
+    torque: Float[Array, "nv na nu"]  # N m requested
+    engine_on: Bool[Array, " nu"]
+
+
+def stage_tables(params, grid: SDPGrid, n_torques: int) -> StageTables:
+    """Evaluate every control at every grid state with the one powertrain step."""
+
+    def at_va(v, a):
+        d = grid_demand(params, v, a)
+        controls = engine_candidates(params, d, n_torques)
+        full = jnp.arange(n_torques + 1) == n_torques
+        impossible = (step(params, PowertrainState(soc=params.soc_target, engine_on=jnp.ones((), bool)),
+                           Control(engine_on=controls.engine_on[-1], engine_torque=controls.engine_torque[-1]),
+                           d).status & _UNMET) != 0
+
+        def at_x(x):
+            r = evaluate_candidates(params, PowertrainState(soc=x, engine_on=jnp.zeros((), bool)), controls, d)
+            return r.fuel, r.soc, admissible(r.status, full, impossible)
+
+        fuel, soc, ok = jax.vmap(at_x)(grid.soc)
+        return fuel, soc, ok, controls.engine_torque, controls.engine_on
+
+    fuel, soc, ok, torque, on = jax.vmap(jax.vmap(at_va, in_axes=(None, 0)), in_axes=(0, None))(
+        grid.speed, grid.acceleration)
+    # (nv, na, nx, nu) -> (nx, nv, na, nu)
+    fuel, soc, ok = (jnp.moveaxis(z, 2, 0) for z in (fuel, soc, ok))
+    lo, hi = params.battery.soc_min, params.battery.soc_max
+    none = ~ok.any(-1)
+    overshoot = jnp.maximum(lo - soc, 0) + jnp.maximum(soc - hi, 0)
+    least = jnp.argmin(overshoot, axis=-1)
+    ok = ok | (none[..., None] & (jnp.arange(ok.shape[-1]) == least[..., None]))
+    return StageTables(fuel=fuel, soc_next=jnp.clip(soc, lo, hi), admissible=ok, fallback=none,
+                       torque=torque, engine_on=on[0, 0])
+
+
+class HybridSDP(AbstractMDP):
+    """The SDP of the module docstring as an :class:`~hevjax.AbstractMDP` on ``grid.shape``
+    (``e`` last: 0 off, 1 on). ``alpha`` [kg per unit SOC^2], ``beta`` [kg per event]
+    are array leaves: ``jax.vmap`` over them solves a batch of maps."""
+
+    tables: StageTables
+    soc_grid: Float[Array, " nx"]
+    soc_target: Float[Array, ""]
+    next_speed_index: Int[Array, "nv na"]
+    next_speed_weight: Float[Array, "nv na"]
+    stopped: Bool[Array, "nv na"]
+    moving: Float[Array, "nv na na2"]
+    launch: Float[Array, " na"]
+    key_off: Float[Array, ""]
+    exogenous_chain: Float[Array, "nva nva"]  # P_va: the driver chain alone, (v, a) flattened
+    exogenous_inverse: Float[Array, "nva nva"]  # (I - P_va)^-1
+    alpha: Float[Array, ""]
+    beta: Float[Array, ""]
+
+    def zero_cost_to_go(self):
+        return jnp.zeros(self.soc_grid.shape + self.stopped.shape + (2,), self.tables.fuel.dtype)
+
+    def expected_next(self, cost_to_go):
+        """``W[i, v, a, e']``: the expected cost-to-go after a step from ``(v, a)`` that ends at
+        SOC node ``i`` with engine state ``e'`` (key-off term excluded)."""
+        j = cost_to_go
+        j0 = j[:, self.next_speed_index]              # (nx, nv, na, na', 2)
+        j1 = j[:, jnp.minimum(self.next_speed_index + 1, j.shape[1] - 1)]
+        w = self.next_speed_weight[None, :, :, None, None]
+        moving = jnp.einsum("vab,xvabe->xvae", self.moving, (1 - w) * j0 + w * j1)
+        stand = jnp.einsum("b,xbe->xe", self.launch, j[:, 0])
+        stand = (1 - self.key_off) * stand
+        return jnp.where(self.stopped[None, :, :, None], stand[:, None, None, :], moving)
+
+    def _continuation(self, w, soc_next, e_next, vi, ai):
+        nx = self.soc_grid.shape[0]
+        dx = self.soc_grid[1] - self.soc_grid[0]
+        pos = (soc_next - self.soc_grid[0]) / dx
+        i0 = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, nx - 2)
+        wx = jnp.clip(pos - i0, 0.0, 1.0)
+        return (1 - wx) * w[i0, vi, ai, e_next] + wx * w[i0 + 1, vi, ai, e_next]
+
+    def _terminal(self, soc_next, stopped):
+        return stopped * self.key_off * self.alpha * (soc_next - self.soc_target) ** 2
+
+    def q_values(self, cost_to_go):
+        t = self.tables
+        w = self.expected_next(cost_to_go)            # (nx, nv, na, 2)
+        e_next = t.engine_on.astype(jnp.int32)
+        vi = jnp.arange(w.shape[1])[None, :, None, None]
+        ai = jnp.arange(w.shape[2])[None, None, :, None]
+        cont = self._continuation(w, t.soc_next, e_next, vi, ai)
+        terminal = self._terminal(t.soc_next, self.stopped[None, :, :, None])
+        q0 = jnp.where(t.admissible, t.fuel + terminal + cont, jnp.inf)      # (nx, nv, na, nu)
+        event = self.beta * (t.engine_on[None, :] != jnp.array([False, True])[:, None])  # (2, nu)
+        return q0[:, :, :, None, :] + event                                     # (nx, nv, na, 2, nu)
+
+    def apply_policy(self, cost_to_go, policy):
+        t = self.tables
+        w = self.expected_next(cost_to_go)
+        pick = lambda z: jnp.take_along_axis(z[:, :, :, None, :], policy[..., None], axis=-1)[..., 0]  # noqa: E731
+        soc_next, fuel, ok = pick(jnp.broadcast_to(t.soc_next, t.fuel.shape)), pick(t.fuel), pick(t.admissible)
+        e_next = t.engine_on[policy]
+        vi = jnp.arange(w.shape[1])[None, :, None, None]
+        ai = jnp.arange(w.shape[2])[None, None, :, None]
+        cont = self._continuation(w, soc_next, e_next.astype(jnp.int32), vi, ai)
+        terminal = self._terminal(soc_next, self.stopped[None, :, :, None])
+        event = self.beta * (e_next != jnp.array([False, True]))
+        return jnp.where(ok, fuel + terminal + cont + event, jnp.inf)
+
+    def preconditioner(self, policy):
+        """Two-level preconditioner for GMRES. Coarse space: functions of ``(v, a)`` that are
+        constant or linear in the SOC and equal for both engine states, where the policy's
+        operator is known in closed form (the driver chain ``P_va`` times the mean SOC drift
+        per ``(v, a)``): the coarse problem is solved exactly, the rest passes unchanged."""
+        nv, na = self.stopped.shape
+        xs = self.soc_grid
+        sigma = jnp.sqrt(jnp.mean((xs - xs.mean()) ** 2))
+        xt = ((xs - xs.mean()) / sigma)[:, None, None, None]
+        soc_next = jnp.take_along_axis(jnp.broadcast_to(self.tables.soc_next, self.tables.fuel.shape)[:, :, :, None, :],
+                                       policy[..., None], axis=-1)[..., 0]
+        drift = soc_next - xs[:, None, None, None]
+        d0 = drift.mean(axis=(0, 3)).reshape(-1) / sigma
+        d1 = (drift * xt).mean(axis=(0, 3)).reshape(-1) / sigma
+        eye = jnp.eye(nv * na, dtype=xs.dtype)
+        p_va = self.exogenous_chain
+        lu = jax.scipy.linalg.lu_factor(eye - p_va - d1[:, None] * p_va)
+
+        def apply(r):
+            r0 = r.mean(axis=(0, 3)).reshape(-1)
+            r1 = (r * xt).mean(axis=(0, 3)).reshape(-1)
+            c1 = jax.scipy.linalg.lu_solve(lu, r1)
+            c0 = self.exogenous_inverse @ (r0 + d0 * (p_va @ c1))
+            shape = (1, nv, na, 1)
+            return r + (c0 - r0).reshape(shape) + xt * (c1 - r1).reshape(shape)
+
+        return apply
+
+
+def build_sdp(params, model: DriverModel, grid: SDPGrid, *, n_torques: int = 21, alpha=10.0, beta=5e-4,
+              tables: StageTables | None = None) -> HybridSDP:
+    """Assemble the SDP (stage tables from the powertrain step, transitions from ``model``)."""
+    if tables is None:
+        tables = jax.jit(stage_tables, static_argnums=2)(params, grid, n_torques)
+    moving, launch, key_off = grid_transitions(model, grid)
+    dt = params.time_step
+    v, a = grid.speed[:, None], grid.acceleration[None, :]
+    v_next = jnp.clip(v + jnp.maximum(a, -v / dt) * dt, 0.0, grid.speed[-1])
+    dv = grid.speed[1] - grid.speed[0]
+    idx = jnp.clip(jnp.floor(v_next / dv).astype(jnp.int32), 0, grid.speed.shape[0] - 2)
+    weight = jnp.clip(v_next / dv - idx, 0.0, 1.0)
+    stopped = v_next <= 1e-9
+    nv, na = stopped.shape
+    rows = jnp.arange(nv * na)
+    p_va = jnp.zeros((nv * na, nv * na), moving.dtype)
+    flat_moving = moving.reshape(nv * na, na)
+    cols0 = (idx.reshape(-1, 1) * na + jnp.arange(na)[None, :])
+    p_va = p_va.at[rows[:, None], cols0].add(((1 - weight).reshape(-1, 1)) * flat_moving)
+    p_va = p_va.at[rows[:, None], cols0 + na].add(weight.reshape(-1, 1) * flat_moving)
+    standstill_row = jnp.zeros(nv * na, moving.dtype).at[jnp.arange(na)].set((1 - key_off) * launch)
+    p_va = jnp.where(stopped.reshape(-1, 1), standstill_row[None, :], p_va)
+    inverse = jnp.linalg.inv(jnp.eye(nv * na, dtype=moving.dtype) - p_va)
+    f = jnp.asarray
+    return HybridSDP(exogenous_chain=p_va, exogenous_inverse=inverse, tables=tables, soc_grid=grid.soc, soc_target=f(params.soc_target, grid.soc.dtype),
+                     next_speed_index=idx, next_speed_weight=weight, stopped=stopped,
+                     moving=moving, launch=launch, key_off=f(key_off, grid.soc.dtype),
+                     alpha=f(alpha, grid.soc.dtype), beta=f(beta, grid.soc.dtype))
+
+
+# ---------------------------------------------------------------------------------------------
+# fingerprints, the map artefact, solving
+
+
+def fingerprint(tree) -> str:
+    """SHA-256 (16 hex digits) of every array leaf of ``tree`` (floats rounded to float32, so
+    that the same model in float32 or float64 has the same fingerprint)."""
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        a = np.asarray(leaf)
+        a = a.astype(np.float32) if np.issubdtype(a.dtype, np.floating) else a.astype(np.int64)
+        h.update(jax.tree_util.keystr(path).encode())
+        h.update(str(a.shape).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+class SDPMap(eqx.Module):
+    """The solved SDP: the time-invariant map ``u*(x, v, a, e)`` (thesis Figure 2.4) and its
+    provenance. Arrays have the grid's shape ``(nx, nv, na, 2)`` (``e`` last: 0 off, 1 on).
+
+    ``engine_on``/``engine_torque`` [N m]: the optimal control; ``cost_to_go`` [kg];
+    ``fallback``: states without an admissible control; ``result``: a :class:`PIResult` code.
+    """
+
+    grid: SDPGrid
+    engine_on: Bool[Array, "nx nv na 2"]
+    engine_torque: Float[Array, "nx nv na 2"]
+    cost_to_go: Float[Array, "nx nv na 2"]
+    fallback: Bool[Array, "nx nv na"]
+    alpha: Float[Array, ""]
+    beta: Float[Array, ""]
+    result: Int[Array, ""]
+    iterations: Int[Array, ""]
+    improvement_history: Float[Array, " max_iterations"]
+    n_torques: int = eqx.field(static=True)
+    vehicle_fingerprint: str = eqx.field(static=True)
+    model_fingerprint: str = eqx.field(static=True)
+
+    def check(self, params, model: DriverModel | None = None) -> "SDPMap":
+        """Raise ``ValueError`` unless the map was solved for ``params`` (and ``model``)."""
+        got = fingerprint(params)
+        if got != self.vehicle_fingerprint:
+            raise ValueError(f"SDP map solved for vehicle fingerprint {self.vehicle_fingerprint}; this vehicle's is "
+                             f"{got}: re-solve the map for this vehicle (hevjax sdp solve)")
+        if model is not None and fingerprint(model) != self.model_fingerprint:
+            raise ValueError(f"SDP map solved for driver model fingerprint {self.model_fingerprint}; this model's is "
+                             f"{fingerprint(model)}: re-solve the map for this driver model")
+        return self
+
+
+def _map_from_solution(params, model, grid, tables, sol: PISolution, alpha, beta, n_torques) -> SDPMap:
+    on = tables.engine_on[sol.policy]
+    vi = jnp.arange(grid.speed.shape[0])[None, :, None, None]
+    ai = jnp.arange(grid.acceleration.shape[0])[None, None, :, None]
+    torque = jnp.where(on, tables.torque[vi, ai, sol.policy], 0.0)
+    return SDPMap(grid=grid, engine_on=on, engine_torque=torque, cost_to_go=sol.cost_to_go, fallback=tables.fallback,
+                  alpha=jnp.asarray(alpha), beta=jnp.asarray(beta), result=sol.result, iterations=sol.iterations,
+                  improvement_history=sol.improvement_history, n_torques=n_torques,
+                  vehicle_fingerprint=fingerprint(params), model_fingerprint=fingerprint(model))
+
+
+def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = None, *, alpha=10.0, beta=5e-4,
+              n_torques: int = 21, max_iterations: int = 40, tolerance: float = 1e-6, progress=None):
+    """Solve the SDP for one ``(alpha, beta)`` or a batch of them (equal-length 1-D sequences):
+    one compiled policy iteration, ``jax.vmap``-ed over the batch. Returns an :class:`SDPMap`
+    (a list of them for a batch) with timing in ``info`` attributes of the returned dict.
+
+    Returns ``(maps, info)``: ``info`` holds ``build_s``, ``solve_s`` (compilation included),
+    ``states``, ``controls``.
+    """
+    import time
+
+    if model is None:
+        from ._generate import reference_driver_model
+
+        model = reference_driver_model()
+    grid = sdp_grid(params) if grid is None else grid
+    a_arr, b_arr = np.atleast_1d(np.asarray(alpha, float)), np.atleast_1d(np.asarray(beta, float))
+    batch = np.ndim(alpha) > 0 or np.ndim(beta) > 0
+    a_arr, b_arr = np.broadcast_arrays(a_arr, b_arr)
+    if a_arr.ndim != 1:
+        raise ValueError(f"alpha/beta shapes {np.shape(alpha)}, {np.shape(beta)}; allowed: scalars or 1-D sequences")
+    for name, arr in (("alpha", a_arr), ("beta", b_arr)):
+        if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise ValueError(f"{name} {arr.tolist()!r}; allowed: finite numbers >= 0 (kg)")
+    t0 = time.perf_counter()
+    tables = jax.jit(stage_tables, static_argnums=2)(params, grid, n_torques)
+    mdp = build_sdp(params, model, grid, n_torques=n_torques, tables=tables)
+    jax.block_until_ready(mdp)
+    build_s = time.perf_counter() - t0
+
+    def one(a, b):
+        m = eqx.tree_at(lambda m: (m.alpha, m.beta), mdp, (a, b))
+        return policy_iteration(m, max_iterations=max_iterations, tolerance=tolerance, restart=SDP_GMRES_RESTART, max_restarts=SDP_GMRES_CYCLES,
+                                evaluation_tolerance=max(10 * tolerance, 1e-8),
+                                progress=progress if a_arr.size == 1 else None)
+
+    t1 = time.perf_counter()
+    dtype = grid.soc.dtype
+    if a_arr.size == 1:
+        sols = [jax.jit(one)(jnp.asarray(a_arr[0], dtype), jnp.asarray(b_arr[0], dtype))]
+    else:
+        stacked = jax.jit(jax.vmap(one))(jnp.asarray(a_arr, dtype), jnp.asarray(b_arr, dtype))
+        sols = [jax.tree_util.tree_map(lambda z, i=i: z[i], stacked) for i in range(a_arr.size)]
+    jax.block_until_ready(sols)
+    solve_s = time.perf_counter() - t1
+    maps = [_map_from_solution(params, model, grid, tables, s, a, b, n_torques) for s, a, b in zip(sols, a_arr, b_arr)]
+    info = dict(build_s=build_s, solve_s=solve_s, states=int(np.prod(grid.shape)), controls=n_torques + 1,
+                fallback_states=int(np.asarray(tables.fallback).sum()))
+    return (maps if batch else maps[0]), info
+
+
+def save_sdp_map(sdp_map: SDPMap, path: "str | os.PathLike") -> None:
+    """Write the map (``.npz``, atomically) with its grids, alpha, beta and fingerprints."""
+    arrays = dict(soc=sdp_map.grid.soc, speed=sdp_map.grid.speed, acceleration=sdp_map.grid.acceleration,
+                  engine_on=sdp_map.engine_on, engine_torque=sdp_map.engine_torque, cost_to_go=sdp_map.cost_to_go,
+                  fallback=sdp_map.fallback, alpha=sdp_map.alpha, beta=sdp_map.beta, result=sdp_map.result,
+                  iterations=sdp_map.iterations, improvement_history=sdp_map.improvement_history)
+    buf = io.BytesIO()
+    np.savez(buf, __format__=np.asarray(MAP_FORMAT), n_torques=np.asarray(sdp_map.n_torques),
+             vehicle_fingerprint=np.asarray(sdp_map.vehicle_fingerprint),
+             model_fingerprint=np.asarray(sdp_map.model_fingerprint),
+             **{k: np.asarray(v) for k, v in arrays.items()})
+    write_atomic_bytes(path, buf.getvalue())
+
+
+def load_sdp_map(path: "str | os.PathLike", params=None, model: DriverModel | None = None) -> SDPMap:
+    """Read a map written by :func:`save_sdp_map`; with ``params`` (and ``model``) it must have
+    been solved for them (``ValueError`` otherwise)."""
+    p = os.fspath(path)
+    try:
+        data = np.load(p, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"SDP map {p!r} cannot be read: {err}") from None
+    with data:
+        if "__format__" not in data or str(data["__format__"]) != MAP_FORMAT:
+            raise ValueError(f"SDP map {p!r}: not a hevjax SDP map file ({MAP_FORMAT})")
+        f = {k: data[k] for k in data.files}
+    j = jnp.asarray
+    m = SDPMap(grid=SDPGrid(soc=j(f["soc"]), speed=j(f["speed"]), acceleration=j(f["acceleration"])),
+               engine_on=j(f["engine_on"]), engine_torque=j(f["engine_torque"]), cost_to_go=j(f["cost_to_go"]),
+               fallback=j(f["fallback"]), alpha=j(f["alpha"]), beta=j(f["beta"]), result=j(f["result"]),
+               iterations=j(f["iterations"]), improvement_history=j(f["improvement_history"]),
+               n_torques=int(f["n_torques"]), vehicle_fingerprint=str(f["vehicle_fingerprint"]),
+               model_fingerprint=str(f["model_fingerprint"]))
+    if params is not None:
+        m.check(params, model)
+    return m
+
+
+def cache_dir() -> str:
+    """Where solved default maps are cached: ``$HEVJAX_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/hevjax``, else ``~/.cache/hevjax``."""
+    d = os.environ.get("HEVJAX_CACHE_DIR")
+    if not d:
+        d = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "hevjax")
+    return d
+
+
+def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress=None) -> tuple[SDPMap, str, bool]:
+    """The map for ``params`` and an :class:`~hevjax._config.SdpSpec` (default: the shipped
+    strategy config), solved on first use and cached, keyed by the fingerprints of the
+    vehicle, the driver model, the grid and the weights. Returns ``(map, path, was_cached)``."""
+    if spec is None:
+        from ._config import load_strategy_config
+
+        spec = load_strategy_config().sdp
+    if model is None:
+        from ._generate import reference_driver_model
+
+        model = reference_driver_model()
+    key = hashlib.sha256(repr((fingerprint(params), fingerprint(model), MAP_FORMAT, spec.alpha, spec.beta,
+                               spec.soc_points, spec.speed_step, spec.acceleration_step, spec.acceleration_limit,
+                               spec.torques)).encode()).hexdigest()[:16]
+    path = os.path.join(cache_dir(), f"sdp-{key}.npz")
+    if os.path.exists(path):
+        try:
+            return load_sdp_map(path, params, model), path, True
+        except ValueError:
+            pass  # unreadable or stale: solve again
+    grid = sdp_grid(params, n_soc=spec.soc_points, speed_step=spec.speed_step,
+                    acceleration_step=spec.acceleration_step, acceleration_limit=spec.acceleration_limit)
+    m, _ = sdp_solve(params, model, grid, alpha=spec.alpha, beta=spec.beta, n_torques=spec.torques, progress=progress)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    save_sdp_map(m, path)
+    return m, path, False
+
+
+# ---------------------------------------------------------------------------------------------
+# the on-line controller
+
+
+def _axis_weights(grid, value):
+    n = grid.shape[0]
+    value = jnp.clip(value, grid[0], grid[-1])
+    i = jnp.clip(jnp.searchsorted(grid, value, side="right") - 1, 0, n - 2)
+    w = jnp.clip((value - grid[i]) / (grid[i + 1] - grid[i]), 0.0, 1.0)
+    return i, w
+
+
+class SDP(AbstractController):
+    """On-line SDP: reads the map at the current state ``(x_k, v_k, a_k, e_k)``.
+
+    Interpolation (multilinear over the 8 grid neighbours in ``(x, v, a)``, at the current
+    engine state ``e_k``, which is on the grid): the engine is on when the weights of the
+    engine-on neighbours sum to at least 1/2; its torque is the weighted mean over the
+    engine-on neighbours only, so an engine-off neighbour (torque 0) never drags the torque
+    of a running engine towards zero. Feasibility fallback: when that control is not
+    admissible at the actual state (SOC window, component limits), the admissible candidate
+    of :func:`hevjax.engine_candidates` with the same engine state and the nearest torque is
+    used (the other engine state if none; engine off if nothing is admissible).
+    """
+
+    map: SDPMap
+
+    def step(self, params, state, controller_state, demand):
+        m = self.map
+        g = m.grid
+        ix, wx = _axis_weights(g.soc, state.soc)
+        iv, wv = _axis_weights(g.speed, demand.speed)
+        ia, wa = _axis_weights(g.acceleration, demand.acceleration)
+        e = state.engine_on.astype(jnp.int32)
+        corners = jnp.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        wts = jnp.where(corners[:, 0] == 1, wx, 1 - wx) * jnp.where(corners[:, 1] == 1, wv, 1 - wv) \
+            * jnp.where(corners[:, 2] == 1, wa, 1 - wa)
+        xi, vi, ai = ix + corners[:, 0], iv + corners[:, 1], ia + corners[:, 2]
+        on = m.engine_on[xi, vi, ai, e]
+        p_on = jnp.sum(wts * on)
+        engine_on = p_on >= 0.5
+        torque = jnp.where(engine_on, jnp.sum(wts * on * m.engine_torque[xi, vi, ai, e]) / jnp.maximum(p_on, 1e-12),
+                           0.0)
+        wanted = Control(engine_on=engine_on, engine_torque=torque)
+        r = step(params, state, wanted, demand)
+        n = m.n_torques
+        controls = engine_candidates(params, demand, n)
+        rc = evaluate_candidates(params, state, controls, demand)
+        full = jnp.arange(n + 1) == n
+        impossible = (step(params, state, Control(engine_on=jnp.ones((), bool), engine_torque=controls.engine_torque[-1]),
+                           demand).status & _UNMET) != 0
+        ok = admissible(rc.status, full, impossible)
+        wanted_ok = admissible(r.status, engine_on & (torque >= controls.engine_torque[-1]), impossible)
+        score = jnp.abs(controls.engine_torque - torque) + 1e6 * (controls.engine_on != engine_on)
+        i = jnp.where(ok.any(), jnp.argmin(jnp.where(ok, score, jnp.inf)), 0)
+        chosen = Control(engine_on=jnp.where(wanted_ok, engine_on, controls.engine_on[i]),
+                         engine_torque=jnp.where(wanted_ok, torque, controls.engine_torque[i]))
+        return chosen, controller_state

@@ -1,0 +1,199 @@
+"""SDP: the policy-iteration solver against exact solutions, the SDP problem, the map
+artefact and the on-line controller (small grids; the default grid is in experiments/)."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import hevjax
+
+
+def _random_mdp(seed, n_states, n_controls, stop=0.05):
+    rng = np.random.default_rng(seed)
+    cost = rng.uniform(0.0, 1.0, (n_states, n_controls))
+    blocked = rng.uniform(size=(n_states, n_controls)) < 0.2
+    blocked[:, 0] = False                                  # every state keeps a control
+    cost[blocked] = np.inf
+    p = rng.uniform(0.0, 1.0, (n_states, n_controls, n_states)) ** 3
+    keep = rng.uniform(stop, 0.5, (n_states, n_controls, 1))  # the rest of the mass ends the trip
+    p = p / p.sum(-1, keepdims=True) * (1 - keep)
+    return cost, p
+
+
+def _exact(cost, p, policy):
+    n = cost.shape[0]
+    c = cost[np.arange(n), policy]
+    return np.linalg.solve(np.eye(n) - p[np.arange(n), policy], c)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n_states=st.integers(2, 5), n_controls=st.integers(1, 3))
+def test_policy_iteration_is_exact_and_optimal_on_random_mdps(seed, n_states, n_controls):
+    cost, p = _random_mdp(seed, n_states, n_controls)
+    sol = hevjax.policy_iteration(hevjax.TabularMDP(cost=jnp.asarray(cost), transition=jnp.asarray(p)),
+                                  tolerance=1e-12, evaluation_tolerance=1e-10)
+    assert int(sol.result) == hevjax.PIResult.CONVERGED
+    policy = np.asarray(sol.policy)
+    j = np.asarray(sol.cost_to_go)
+    np.testing.assert_allclose(j, _exact(cost, p, policy), rtol=0, atol=1e-6)
+    # optimal: no admissible deterministic policy is better in any state
+    best = np.full(n_states, np.inf)
+    for pol in itertools.product(range(n_controls), repeat=n_states):
+        pol = np.asarray(pol)
+        if np.isinf(cost[np.arange(n_states), pol]).any():
+            continue
+        best = np.minimum(best, _exact(cost, p, pol))
+    np.testing.assert_allclose(j, best, rtol=0, atol=1e-6)
+
+
+def test_policy_iteration_reports_max_iterations():
+    cost, p = _random_mdp(3, 5, 3)
+    mdp = hevjax.TabularMDP(cost=jnp.asarray(cost), transition=jnp.asarray(p))
+    worst = np.argmax(np.where(np.isinf(cost), -1, cost), axis=1)
+    sol = hevjax.policy_iteration(mdp, max_iterations=1, initial_policy=worst)
+    if int(sol.iterations) == 1 and int(np.asarray(sol.changed_history)[0]) > 0:
+        assert int(sol.result) == hevjax.PIResult.MAX_ITERATIONS
+    assert hevjax.PIResult.describe(sol.result) in ("converged", "max_iterations reached")
+
+
+def test_vmap_over_problems_equals_a_loop():
+    pairs = [_random_mdp(s, 4, 2) for s in range(3)]
+    cost = jnp.asarray(np.stack([c for c, _ in pairs]))
+    p = jnp.asarray(np.stack([q for _, q in pairs]))
+    batched = jax.vmap(lambda c, q: hevjax.policy_iteration(hevjax.TabularMDP(cost=c, transition=q)))(cost, p)
+    for i in range(3):
+        one = hevjax.policy_iteration(hevjax.TabularMDP(cost=cost[i], transition=p[i]))
+        np.testing.assert_array_equal(np.asarray(batched.policy[i]), np.asarray(one.policy))
+        np.testing.assert_allclose(np.asarray(batched.cost_to_go[i]), np.asarray(one.cost_to_go), atol=1e-9)
+
+
+# --- the SDP problem on a small grid --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small(params):
+    grid = hevjax.sdp_grid(params, n_soc=9, speed_step=4.0, acceleration_step=0.5, acceleration_limit=3.0)
+    model = hevjax.reference_driver_model()
+    return grid, model
+
+
+@pytest.fixture(scope="module")
+def small_maps(params, small):
+    grid, model = small
+    maps, info = hevjax.sdp_solve(params, model, grid, alpha=[10.0, 10.0], beta=[0.0, 1e-3], n_torques=6)
+    return maps, info
+
+
+def test_driver_transitions_are_distributions(params, small):
+    from hevjax._sdp import grid_transitions
+
+    grid, model = small
+    moving, launch, key_off = grid_transitions(model, grid)
+    np.testing.assert_allclose(np.asarray(moving).sum(-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(float(np.asarray(launch).sum()), 1.0, atol=1e-12)
+    a = np.asarray(grid.acceleration)
+    assert np.all(np.asarray(launch)[a < 0] == 0)
+    assert 0 < float(key_off) < 0.1
+
+
+def test_model_gear_is_neutral_at_standstill_and_valid(params):
+    v = jnp.asarray([0.0, 0.0, 5.0, 20.0, 40.0])
+    a = jnp.asarray([0.0, 1.0, 1.0, -0.5, 0.0])
+    g = np.asarray(jax.vmap(lambda s, x: hevjax.model_gear(params, s, x))(v, a))
+    assert g[0] == 0 and g[1] == 1 and np.all(g[2:] >= 1) and np.all(g <= 6)
+    assert g[4] >= g[3] >= g[2]
+
+
+def test_sdp_solves_and_converges_on_a_small_grid(small_maps):
+    maps, info = small_maps
+    for m in maps:
+        assert int(m.result) == hevjax.PIResult.CONVERGED
+        assert np.all(np.isfinite(np.asarray(m.cost_to_go))) and np.all(np.asarray(m.cost_to_go) >= 0)
+        on = np.asarray(m.engine_on)
+        assert np.all(np.asarray(m.engine_torque)[~on] == 0)
+    assert info["states"] == int(np.prod(maps[0].grid.shape)) == 9 * 12 * 13 * 2 and info["controls"] == 7
+
+
+def test_sdp_cost_to_go_satisfies_bellman(params, small):
+    grid, model = small
+    mdp = hevjax.build_sdp(params, model, grid, n_torques=6, alpha=10.0, beta=5e-4)
+    sol = hevjax.policy_iteration(mdp, tolerance=1e-10, evaluation_tolerance=1e-9)
+    q = mdp.q_values(sol.cost_to_go)
+    np.testing.assert_allclose(np.asarray(q.min(-1)), np.asarray(sol.cost_to_go), atol=1e-8)
+
+
+def test_raising_beta_lowers_engine_events(params, small, small_maps):
+    maps, _ = small_maps
+    cycles = hevjax.load_cycles("nedc,udds")
+    events = [int(np.asarray(hevjax.simulate_cycles(params, hevjax.SDP(map=m), cycles).engine_events).sum())
+              for m in maps]
+    assert events[1] < events[0], events
+
+
+def test_sdp_keeps_soc_in_window(params, small_maps):
+    cycles = hevjax.load_cycles("wltc_class3b,artemis_urban,artemis_motorway150")
+    s = hevjax.simulate_cycles(params, hevjax.SDP(map=small_maps[0][1]), cycles)
+    assert np.all(np.asarray(s.soc_min) >= 0.30 - 1e-12) and np.all(np.asarray(s.soc_max) <= 0.70 + 1e-12)
+    assert np.all(np.isfinite(np.asarray(s.fuel)))
+
+
+def test_map_save_load_is_bit_identical_and_checks_the_vehicle(params, small, small_maps, tmp_path):
+    m = small_maps[0][1]
+    path = tmp_path / "map.npz"
+    hevjax.save_sdp_map(m, path)
+    back = hevjax.load_sdp_map(path, params, small[1])
+    cycles = hevjax.load_cycles("nedc")
+    a = hevjax.to_numpy(hevjax.simulate_cycles(params, hevjax.SDP(map=m), cycles))
+    b = hevjax.to_numpy(hevjax.simulate_cycles(params, hevjax.SDP(map=back), cycles))
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+    import equinox as eqx
+
+    heavier = eqx.tree_at(lambda p: p.chassis.mass, params, params.chassis.mass + 100.0)
+    with pytest.raises(ValueError, match=r"SDP map solved for vehicle fingerprint [0-9a-f]{16}; this vehicle's is "
+                                         r"[0-9a-f]{16}: re-solve the map"):
+        hevjax.load_sdp_map(path, heavier)
+    other_model = hevjax.fit_driver_model(hevjax.load_cycles("nedc,udds,wltc_class3b"))
+    with pytest.raises(ValueError, match="SDP map solved for driver model fingerprint"):
+        hevjax.load_sdp_map(path, params, other_model)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a map")
+    with pytest.raises(ValueError, match="bad.npz' cannot be read"):
+        hevjax.load_sdp_map(bad)
+
+
+def test_sdp_solve_rejects_bad_weights(params, small):
+    grid, model = small
+    with pytest.raises(ValueError, match=r"beta \[-1.0\]; allowed: finite numbers >= 0"):
+        hevjax.sdp_solve(params, model, grid, beta=-1.0)
+    with pytest.raises(ValueError, match="n_soc 2; allowed: an integer >= 3"):
+        hevjax.sdp_grid(params, n_soc=2)
+
+
+def test_controller_interpolation_never_mixes_an_off_torque(params, small_maps):
+    """Between an engine-on and an engine-off neighbour the torque is the on-neighbours' mean."""
+    m = small_maps[0][1]
+    on = np.asarray(m.engine_on)
+    torque = np.asarray(m.engine_torque)
+    idx = np.argwhere(on[:-1, :, :, 0] & ~on[1:, :, :, 0] & (torque[:-1, :, :, 0] > 0))
+    assert idx.size, "no on/off boundary along the SOC axis"
+    g = m.grid
+    checked = 0
+    for i, j, k in idx:
+        soc = 0.7 * float(g.soc[i]) + 0.3 * float(g.soc[i + 1])
+        demand = hevjax.Demand(speed=g.speed[j], acceleration=g.acceleration[k], slope=jnp.asarray(0.0),
+                               gear=hevjax.model_gear(params, g.speed[j], g.acceleration[k]))
+        state = hevjax.PowertrainState(soc=jnp.asarray(soc), engine_on=jnp.asarray(False))
+        wanted = hevjax.Control(engine_on=jnp.asarray(True), engine_torque=jnp.asarray(torque[i, j, k, 0]))
+        if int(hevjax.step(params, state, wanted, demand).status) != 0:
+            continue                                   # the fallback would step in
+        control, _ = hevjax.SDP(map=m).step(params, state, None, demand)
+        assert bool(control.engine_on)
+        assert float(control.engine_torque) == pytest.approx(float(torque[i, j, k, 0]), rel=1e-9)
+        checked += 1
+    assert checked > 0
