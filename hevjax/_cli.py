@@ -39,6 +39,8 @@ def _run_strategies(args, names, default_cycles):
         if name in ("pmp", "dp", "ecms"):
             log(f"{tag}: solving off-line ({'s0 from PMP on the reference cycles' if name == 'ecms' else 'the cycles'};"
                 " compiling on first use) ...")
+        if name == "sdp":
+            log(f"{tag}: the SDP map (solved on first use, about a minute, then cached) ...")
         ctrl, per_cycle, info = build_strategy(
             name, params, cycles, args.strategy_config,
             progress=lambda *a, tag=tag: log(f"{tag}: ... {'/'.join(str(x) for x in a)}"))
@@ -121,6 +123,36 @@ def _calibrate(args) -> int:
               f"{'min final':>9s} {'SOC min':>7s} {'SOC max':>7s} {'window':>6s} {'final>=0.4':>10s}")
         for r in results:
             print(f"{r['kp']:6.3g} {r['psi_kg_per_event']:8.2g} {r['fuel_l_per_100km']:8.3f} "
+                  f"{r['fuel_l_per_100km_corrected']:9.3f} {r['engine_events_per_min']:10.2f} "
+                  f"{r['final_soc_mean']:9.3f} {r['final_soc_min']:9.3f} {r['soc_min']:7.3f} {r['soc_max']:7.3f} "
+                  f"{'yes' if r['soc_window_ok'] else 'no':>6s} {'yes' if r['final_soc_ok'] else 'no':>10s}")
+    return 0
+
+
+def _calibrate_sdp(args) -> int:
+    from ._config import load_strategy_config
+    from ._cycles import load_cycles
+    from ._io import write_json
+    from ._params import load_vehicle
+    from ._study import calibrate_sdp
+
+    log = _log(args)
+    alphas, betas = _floats(args.alpha, "--alpha"), _floats(args.beta, "--beta")
+    params = load_vehicle(args.config)
+    cycles = load_cycles(args.cycles)
+    spec = load_strategy_config(args.strategy_config).sdp
+    log(f"hevjax calibrate sdp: {len(alphas)} x {len(betas)} maps (about 15 s each after the first), "
+        f"then one sweep on {len(cycles)} cycle(s) ...")
+    results = calibrate_sdp(params, cycles, alphas, betas, spec=spec,
+                            progress=lambda what, i, n: log(f"  {what} {i}/{n} done"))
+    if args.json:
+        write_json(args.json, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
+                                   settings=results))
+    if args.json != "-":
+        print(f"{'alpha':>6s} {'beta':>8s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} {'final SOC':>9s} "
+              f"{'min final':>9s} {'SOC min':>7s} {'SOC max':>7s} {'window':>6s} {'final>=0.4':>10s}")
+        for r in results:
+            print(f"{r['alpha']:6.3g} {r['beta_kg_per_event']:8.2g} {r['fuel_l_per_100km']:8.3f} "
                   f"{r['fuel_l_per_100km_corrected']:9.3f} {r['engine_events_per_min']:10.2f} "
                   f"{r['final_soc_mean']:9.3f} {r['final_soc_min']:9.3f} {r['soc_min']:7.3f} {r['soc_max']:7.3f} "
                   f"{'yes' if r['soc_window_ok'] else 'no':>6s} {'yes' if r['final_soc_ok'] else 'no':>10s}")
@@ -230,6 +262,47 @@ def _cycles_model(args) -> int:
     return 0
 
 
+def _sdp_solve(args) -> int:
+    import time
+
+    from ._config import load_strategy_config
+    from ._io import write_json
+    from ._markov import load_driver_model
+    from ._params import load_vehicle
+    from ._policy_iteration import PIResult
+    from ._sdp import save_sdp_map, sdp_grid, sdp_solve
+
+    log = _log(args)
+    spec = load_strategy_config(args.strategy_config).sdp
+    alpha = spec.alpha if args.alpha is None else args.alpha
+    beta = spec.beta if args.beta is None else args.beta
+    params = load_vehicle(args.config)
+    model = load_driver_model(args.model) if args.model else None
+    grid = sdp_grid(params, n_soc=args.soc_points or spec.soc_points, speed_step=spec.speed_step,
+                    acceleration_step=spec.acceleration_step, acceleration_limit=spec.acceleration_limit)
+    log(f"hevjax sdp solve: grid {' x '.join(str(n) for n in grid.shape)} states, {spec.torques + 1} controls, "
+        f"alpha {alpha:g}, beta {beta:g} (compiling, then policy iteration) ...")
+    t0 = time.perf_counter()
+
+    def progress(it, improvement):
+        log(f"  policy iteration {int(it)}: cost improvement {float(improvement):.3e} kg")
+
+    m, info = sdp_solve(params, model, grid, alpha=alpha, beta=beta, n_torques=spec.torques, progress=progress)
+    save_sdp_map(m, args.out)
+    summary = dict(out=str(args.out), result=PIResult.describe(m.result), iterations=int(m.iterations),
+                   improvement_history=[float(x) for x in m.improvement_history[: int(m.iterations)]],
+                   alpha=float(alpha), beta_kg_per_event=float(beta), grid=list(grid.shape),
+                   wall_s=time.perf_counter() - t0, **info,
+                   vehicle_fingerprint=m.vehicle_fingerprint, model_fingerprint=m.model_fingerprint)
+    if args.json:
+        write_json(args.json, summary)
+    if args.json != "-":
+        for key in ("result", "iterations", "states", "controls", "fallback_states", "build_s", "solve_s", "out"):
+            v = summary[key]
+            print(f"{key:18s} {v:.2f}" if isinstance(v, float) else f"{key:18s} {v}")
+    return 0 if int(m.result) == PIResult.CONVERGED else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hevjax", description="Energy management of parallel hybrids, in JAX.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -266,6 +339,29 @@ def build_parser() -> argparse.ArgumentParser:
     ce.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
     ce.add_argument("--quiet", action="store_true")
     ce.set_defaults(func=_calibrate)
+    cs = csub_.add_parser("sdp", help="an alpha x beta grid of SDP maps, solved and swept on the cycles")
+    cs.add_argument("--alpha", default="10", help="comma list of alpha (kg)")
+    cs.add_argument("--beta", default="0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3", help="comma list of beta (kg per event)")
+    cs.add_argument("--cycles", default="random100", help="cycles (default: random100)")
+    cs.add_argument("--config", default=None, help="vehicle YAML")
+    cs.add_argument("--strategy-config", default=None, help="strategy YAML (the sdp grid and torques)")
+    cs.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
+    cs.add_argument("--quiet", action="store_true")
+    cs.set_defaults(func=_calibrate_sdp)
+
+    sdp = sub.add_parser("sdp", help="stochastic dynamic programming: solve the SDP map")
+    ssub = sdp.add_subparsers(dest="sdp_command", required=True)
+    sol = ssub.add_parser("solve", help="policy iteration on the (x, v, a, e) grid; writes the map (.npz)")
+    sol.add_argument("--alpha", type=float, default=None, help="terminal SOC weight, kg (default: strategy config)")
+    sol.add_argument("--beta", type=float, default=None, help="engine-event cost, kg per event (default: config)")
+    sol.add_argument("--soc-points", type=int, default=None, help="SOC grid points (default: config, 41)")
+    sol.add_argument("--model", default=None, help="driver model .npz (default: fitted on the shipped cycles)")
+    sol.add_argument("--config", default=None, help="vehicle YAML")
+    sol.add_argument("--strategy-config", default=None, help="strategy calibration YAML")
+    sol.add_argument("--out", required=True, metavar="MAP", help="output map (.npz)")
+    sol.add_argument("--json", default=None, metavar="FILE", help="write a summary as JSON to FILE ('-': stdout)")
+    sol.add_argument("--quiet", action="store_true")
+    sol.set_defaults(func=_sdp_solve)
 
     cyc = sub.add_parser("cycles", help="driving cycles: list, show, generate, fit the driver model")
     csub = cyc.add_subparsers(dest="cycles_command", required=True)

@@ -139,7 +139,8 @@ def grid_transitions(model: DriverModel, grid: SDPGrid):
     cdf = 0.5 * (1 + jsp.erf((jnp.log(pos_edges) - model.launch_log_mean) / (model.launch_log_std * math.sqrt(2))))
     cdf = jnp.where(edges > 0, cdf, 0.0)
     take = jnp.diff(jnp.concatenate([jnp.zeros(1, cdf.dtype), cdf, jnp.ones(1, cdf.dtype)]))
-    take = take.at[zero + 1].add(take[: zero + 1].sum()).at[: zero + 1].set(0.0)  # launches are > 0
+    not_positive = jnp.arange(a.shape[0]) <= zero
+    take = jnp.where(not_positive, 0.0, take).at[zero + 1].add(jnp.sum(jnp.where(not_positive, take, 0.0)))  # a > 0
     stay_share = 1 - model.key_off_probability - model.take_off_probability
     launch = (model.take_off_probability * take + stay_share * hold) / (1 - model.key_off_probability)
     return moving, launch, model.key_off_probability
@@ -379,13 +380,17 @@ def _map_from_solution(params, model, grid, tables, sol: PISolution, alpha, beta
 
 
 def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = None, *, alpha=10.0, beta=5e-4,
-              n_torques: int = 21, max_iterations: int = 40, tolerance: float = 1e-6, progress=None):
-    """Solve the SDP for one ``(alpha, beta)`` or a batch of them (equal-length 1-D sequences):
-    one compiled policy iteration, ``jax.vmap``-ed over the batch. Returns an :class:`SDPMap`
-    (a list of them for a batch) with timing in ``info`` attributes of the returned dict.
+              n_torques: int = 21, max_iterations: int = 40, tolerance: float = 1e-6, batch_mode: str = "sequential",
+              progress=None):
+    """Solve the SDP for one ``(alpha, beta)`` or a batch of them (1-D sequences, broadcast).
 
-    Returns ``(maps, info)``: ``info`` holds ``build_s``, ``solve_s`` (compilation included),
-    ``states``, ``controls``.
+    The stage tables and the driver chain are built once; policy iteration is compiled
+    once (alpha and beta are traced). A batch runs ``"sequential"``-ly, each solve
+    warm-started from the previous policy (fastest on a CPU), or as one ``"vmap"``-ed call.
+    ``tolerance``: the cost improvement (kg) at which policy iteration stops.
+
+    Returns ``(maps, info)``: an :class:`SDPMap` (a list for a batch); ``info`` holds
+    ``build_s``, ``solve_s`` (compilation included), ``states``, ``controls``, ``fallback_states``.
     """
     import time
 
@@ -403,24 +408,34 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
         if not np.all(np.isfinite(arr)) or np.any(arr < 0):
             raise ValueError(f"{name} {arr.tolist()!r}; allowed: finite numbers >= 0 (kg)")
     t0 = time.perf_counter()
-    tables = jax.jit(stage_tables, static_argnums=2)(params, grid, n_torques)
-    mdp = build_sdp(params, model, grid, n_torques=n_torques, tables=tables)
+    mdp = jax.jit(build_sdp, static_argnames="n_torques")(params, model, grid, n_torques=n_torques)
+    tables = mdp.tables
     jax.block_until_ready(mdp)
     build_s = time.perf_counter() - t0
 
-    def one(a, b):
-        m = eqx.tree_at(lambda m: (m.alpha, m.beta), mdp, (a, b))
-        return policy_iteration(m, max_iterations=max_iterations, tolerance=tolerance, restart=SDP_GMRES_RESTART, max_restarts=SDP_GMRES_CYCLES,
-                                evaluation_tolerance=max(10 * tolerance, 1e-8),
-                                progress=progress if a_arr.size == 1 else None)
+    def one(m, a, b, pi0):  # the problem is an argument, not a constant baked into the program
+        m = eqx.tree_at(lambda m: (m.alpha, m.beta), m, (a, b))
+        return policy_iteration(m, max_iterations=max_iterations, tolerance=tolerance, restart=SDP_GMRES_RESTART,
+                                max_restarts=SDP_GMRES_CYCLES, evaluation_tolerance=max(10 * tolerance, 1e-8),
+                                initial_policy=pi0, progress=progress if a_arr.size == 1 else None)
 
     t1 = time.perf_counter()
     dtype = grid.soc.dtype
-    if a_arr.size == 1:
-        sols = [jax.jit(one)(jnp.asarray(a_arr[0], dtype), jnp.asarray(b_arr[0], dtype))]
-    else:
-        stacked = jax.jit(jax.vmap(one))(jnp.asarray(a_arr, dtype), jnp.asarray(b_arr, dtype))
+    pi0 = jax.jit(lambda m: m.initial_policy())(mdp)
+    if a_arr.size == 1 or batch_mode == "sequential":
+        solve = jax.jit(one)
+        sols = []
+        for i, (a, b) in enumerate(zip(a_arr, b_arr)):
+            sols.append(jax.block_until_ready(solve(mdp, jnp.asarray(a, dtype), jnp.asarray(b, dtype), pi0)))
+            pi0 = sols[-1].policy  # warm start: neighbouring weights have close policies
+            if progress is not None and a_arr.size > 1:
+                progress(i + 1, a_arr.size)
+    elif batch_mode == "vmap":
+        stacked = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))(mdp, jnp.asarray(a_arr, dtype),
+                                                                     jnp.asarray(b_arr, dtype), pi0)
         sols = [jax.tree_util.tree_map(lambda z, i=i: z[i], stacked) for i in range(a_arr.size)]
+    else:
+        raise ValueError(f"batch_mode {batch_mode!r}; allowed: 'sequential', 'vmap'")
     jax.block_until_ready(sols)
     solve_s = time.perf_counter() - t1
     maps = [_map_from_solution(params, model, grid, tables, s, a, b, n_torques) for s, a, b in zip(sols, a_arr, b_arr)]

@@ -31,7 +31,7 @@ SOC_CORRECTION_OFFSETS = (-0.05, 0.05)  # initial-SOC offsets of the extra runs 
 SOC_BOUND_MARGIN = 1e-3  # a run that comes this close to a SOC bound counts as hitting it
 
 
-DEFAULT_COMPARE = ("thermal", "heuristic", "ecms", "pmp")  # DP on request (--strategies ...,dp)
+DEFAULT_COMPARE = ("thermal", "heuristic", "ecms", "sdp", "pmp")  # DP on request (--strategies ...,dp)
 
 
 def strategy_names() -> tuple[str, ...]:
@@ -68,12 +68,23 @@ def _ecms(params, cycles, strategy_config, progress):
                              kp=e.kp, psi_kg_per_event=e.psi)
 
 
+def _sdp(params, cycles, strategy_config, progress):
+    from ._config import load_strategy_config
+    from ._sdp import SDP, cached_sdp_map
+
+    spec = load_strategy_config(strategy_config).sdp
+    m, path, was_cached = cached_sdp_map(params, spec, progress=progress)
+    return SDP(map=m), False, dict(alpha=spec.alpha, beta_kg_per_event=spec.beta, map=path, map_cached=was_cached,
+                                   map_iterations=int(m.iterations), map_result=int(m.result))
+
+
 _BUILDERS = {
     "thermal": lambda params, cycles, cfg, progress: (Thermal(), False, {}),
     "ecms": _ecms,
     "heuristic": lambda params, cycles, cfg, progress: (Heuristic.from_config(cfg), False, {}),
     "pmp": _pmp,
     "dp": _dp,
+    "sdp": _sdp,
 }
 
 
@@ -201,6 +212,13 @@ def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int =
         raise ValueError("calibrate_ecms: empty k_p x psi grid; allowed: at least one value each")
     controllers = stack_controllers([ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(k), psi=jnp.asarray(q),
                                           n_torques=n_torques) for k, q in grid])
+    infos = [dict(s0=s0, kp=k, psi_kg_per_event=q) for k, q in grid]
+    return _sweep_summaries(params, cycles, controllers, infos, "ecms", soc_offsets, bucket_steps, progress)
+
+
+def _sweep_summaries(params, cycles, controllers, infos, name, soc_offsets, bucket_steps, progress):
+    """One compiled sweep of stacked ``controllers`` per initial SOC; one summary per setting
+    with ``soc_window_ok`` and ``final_soc_ok`` (see :func:`calibrate_ecms`)."""
     x0 = float(params.soc_initial)
     runs = []
     for r, soc in enumerate([x0, *(x0 + o for o in soc_offsets)]):
@@ -210,13 +228,39 @@ def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int =
             progress(r + 1, 1 + len(soc_offsets))
     b = params.battery
     out = []
-    for j, (k, q) in enumerate(grid):
+    for j, info in enumerate(infos):
         per = {key: np.stack([run[key][j] for run in runs]) for key in runs[0] if key != "pathway"}
         per["pathway"] = {key: np.stack([run["pathway"][key][j] for run in runs]) for key in runs[0]["pathway"]}
-        res = summarize_runs(params, cycles, per, name="ecms", info=dict(s0=s0, kp=k, psi_kg_per_event=q))
+        res = summarize_runs(params, cycles, per, name=name, info=info)
         # the step never lets the SOC leave the window, so the constraint reads: never at its bounds
         res["soc_window_ok"] = bool(per["soc_min"][0].min() > float(b.soc_min) + SOC_BOUND_MARGIN
                                     and per["soc_max"][0].max() < float(b.soc_max) - SOC_BOUND_MARGIN)
         res["final_soc_ok"] = bool(per["soc_final"][0].min() >= 0.40)
         out.append(res)
     return out
+
+
+def calibrate_sdp(params, cycles: list, alphas, betas, *, spec=None, model=None, soc_offsets=SOC_CORRECTION_OFFSETS,
+                  bucket_steps: int = 1200, progress=None) -> list[dict]:
+    """An (alpha, beta) grid of SDP maps (thesis 3.2.1), solved in one :func:`hevjax.sdp_solve`
+    call (one compilation, warm-started in sequence) and simulated as one compiled sweep per
+    initial SOC. ``spec``: the grid and torques (default: the shipped ``sdp`` section).
+    Returns one summary per setting, as :func:`calibrate_ecms`, with ``alpha``, ``beta``
+    and the map's ``map_iterations`` and ``map_result``."""
+    from ._config import load_strategy_config
+    from ._sdp import SDP, sdp_grid, sdp_solve
+
+    spec = load_strategy_config().sdp if spec is None else spec
+    grid = [(float(a), float(b)) for a in alphas for b in betas]
+    if not grid:
+        raise ValueError("calibrate_sdp: empty alpha x beta grid; allowed: at least one value each")
+    g = sdp_grid(params, n_soc=spec.soc_points, speed_step=spec.speed_step, acceleration_step=spec.acceleration_step,
+                 acceleration_limit=spec.acceleration_limit)
+    maps, info = sdp_solve(params, model, g, alpha=[a for a, _ in grid], beta=[b for _, b in grid],
+                           n_torques=spec.torques,
+                           progress=None if progress is None else (lambda i, n: progress("map", i, n)))
+    controllers = stack_controllers([SDP(map=m) for m in maps])
+    infos = [dict(alpha=a, beta_kg_per_event=b, map_iterations=int(m.iterations), map_result=int(m.result),
+                  map_solve_s=info["solve_s"] / len(maps)) for (a, b), m in zip(grid, maps)]
+    return _sweep_summaries(params, cycles, controllers, infos, "sdp", soc_offsets, bucket_steps,
+                            None if progress is None else (lambda r, n: progress("simulation", r, n)))

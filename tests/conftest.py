@@ -20,3 +20,17 @@ def params():
 @pytest.fixture(scope="session")
 def all_cycles():
     return [hevjax.load_cycle(name) for name in hevjax.shipped_cycles()]
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_cache_dir(tmp_path_factory):
+    """SDP maps solved by tests go to a temporary cache, never the user's."""
+    import os
+
+    old = os.environ.get("HEVJAX_CACHE_DIR")
+    os.environ["HEVJAX_CACHE_DIR"] = str(tmp_path_factory.mktemp("hevjax-cache"))
+    yield
+    if old is None:
+        os.environ.pop("HEVJAX_CACHE_DIR", None)
+    else:
+        os.environ["HEVJAX_CACHE_DIR"] = old

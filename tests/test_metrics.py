@@ -243,4 +243,5 @@ def test_cli_simulate_heuristic_json(tmp_path):
 @pytest.mark.slow
 def test_cli_compare_default(capsys):
     assert main(["compare", "--quiet"]) == 0
-    assert "heuristic" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "heuristic" in out and "sdp" in out

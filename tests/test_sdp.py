@@ -197,3 +197,81 @@ def test_controller_interpolation_never_mixes_an_off_torque(params, small_maps):
         assert float(control.engine_torque) == pytest.approx(float(torque[i, j, k, 0]), rel=1e-9)
         checked += 1
     assert checked > 0
+
+
+# --- configuration and command line ----------------------------------------------------------
+
+
+def _strategy_yaml(tmp_path, **sdp):
+    import yaml
+
+    raw = yaml.safe_load(hevjax._config.default_strategies_path().read_text())
+    raw["sdp"].update(dict(soc_points=9, speed_step_m_s=4.0, acceleration_step_m_s2=0.5,
+                           acceleration_limit_m_s2=3.0, torques=6), **sdp)
+    path = tmp_path / "strategies.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return raw, path
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("alpha_kg", -1.0, r"sdp.alpha_kg = -1.0: out of range; must be >= 0"),
+    ("beta_kg_per_event", "a lot", r"sdp.beta_kg_per_event = 'a lot'"),
+    ("soc_points", 2, r"sdp.soc_points = 2; allowed: an integer >= 3"),
+    ("speed_step_m_s", 0.0, r"sdp.speed_step_m_s = 0.0: out of range; must be > 0"),
+])
+def test_bad_sdp_config(tmp_path, key, value, message):
+    raw, _ = _strategy_yaml(tmp_path)
+    raw["sdp"][key] = value
+    with pytest.raises(ValueError, match=message):
+        hevjax.load_strategy_config(raw)
+
+
+def test_cli_sdp_solve_and_simulate_with_cache(tmp_path, monkeypatch, capsys):
+    import json
+
+    from hevjax._cli import main
+
+    _, cfg = _strategy_yaml(tmp_path)
+    out = tmp_path / "map.npz"
+    summary = tmp_path / "map.json"
+    assert main(["sdp", "solve", "--alpha", "10", "--beta", "5e-4", "--strategy-config", str(cfg),
+                 "--out", str(out), "--json", str(summary)]) == 0
+    err = capsys.readouterr().err
+    assert "policy iteration 1: cost improvement" in err
+    s = json.loads(summary.read_text())
+    assert s["result"] == "converged" and s["iterations"] >= 1 and s["grid"] == [9, 12, 13, 2]
+    assert hevjax.load_sdp_map(out, hevjax.load_vehicle()).n_torques == 6
+
+    monkeypatch.setenv("HEVJAX_CACHE_DIR", str(tmp_path / "cache"))
+    res = tmp_path / "sim.json"
+    args = ["simulate", "--strategy", "sdp", "--cycles", "nedc", "--strategy-config", str(cfg), "--json", str(res),
+            "--quiet"]
+    assert main(args) == 0
+    first = json.loads(res.read_text())
+    assert first["map_cached"] is False and first["map_result"] == 0
+    assert main(args) == 0
+    second = json.loads(res.read_text())
+    assert second["map_cached"] is True and second["fuel_g"] == first["fuel_g"]
+    assert main(["sdp", "solve", "--beta", "-1", "--strategy-config", str(cfg), "--out", str(out), "--quiet"]) == 2
+    assert "beta [-1.0]; allowed: finite numbers >= 0" in capsys.readouterr().err
+
+
+def test_cli_calibrate_sdp(tmp_path, capsys):
+    import json
+
+    from hevjax._cli import main
+
+    _, cfg = _strategy_yaml(tmp_path)
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", "sdp", "--alpha", "10", "--beta", "0,1e-3", "--cycles", "nedc,udds",
+                 "--strategy-config", str(cfg), "--json", str(out)]) == 0
+    assert "map 2/2 done" in capsys.readouterr().err
+    settings = json.loads(out.read_text())["settings"]
+    assert [(r["alpha"], r["beta_kg_per_event"]) for r in settings] == [(10.0, 0.0), (10.0, 1e-3)]
+    for r in settings:
+        assert {"fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
+                "soc_window_ok", "final_soc_ok", "map_iterations", "map_result", "per_cycle"} <= set(r)
+        assert r["map_result"] == 0
+    assert settings[1]["engine_events_per_min"] < settings[0]["engine_events_per_min"]
+    assert main(["calibrate", "sdp", "--beta", "x", "--cycles", "nedc", "--quiet"]) == 2
+    assert "--beta 'x'; allowed: a comma list of numbers" in capsys.readouterr().err

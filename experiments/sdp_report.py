@@ -1,0 +1,142 @@
+"""SDP calibration on random100, after thesis 3.2.1 (Figures 3.3, 3.8 and 3.9).
+
+1. alpha sweep with beta = 0.001 (Figure 3.3, and the finer values below 10): the
+   smallest alpha meeting the SOC constraints on every random100 cycle (no cycle
+   at a bound of the SOC window, every final SOC >= 0.40).
+2. beta sweep with alpha = 10 (Figure 3.8): the smallest beta meeting 2 engine
+   events per minute on average; fuel against events (Figure 3.9).
+Every map is solved on the default grid (hevjax.sdp_solve, one compilation for all
+weights, each solve warm-started from the previous policy) and simulated on
+random100 from three initial SOCs (SOC-corrected fuel). Prints markdown tables,
+writes PNGs to ``--out``/figures and, with ``--json``, every figure.
+"""
+
+import argparse
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import hevjax  # noqa: E402
+from hevjax._study import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
+
+ALPHAS = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0)
+ALPHA_BETA = 0.001
+BETAS = (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
+BETA_ALPHA = 10.0
+EVENT_LIMIT = 2.0
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", default="docs")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    params = hevjax.load_vehicle()
+    model = hevjax.reference_driver_model()
+    cycles = hevjax.load_random100()
+    grid = hevjax.sdp_grid(params)
+    lo, hi = float(params.battery.soc_min), float(params.battery.soc_max)
+
+    def solve(alphas, betas, label):
+        t = time.perf_counter()
+        maps, info = hevjax.sdp_solve(params, model, grid, alpha=list(alphas), beta=list(betas),
+                                      progress=lambda i, n: print(f"  {label}: map {i}/{n} "
+                                                                  f"({time.perf_counter() - t:.0f} s)", flush=True))
+        print(f"{label}: {len(maps)} maps in {info['solve_s']:.1f} s (+ {info['build_s']:.1f} s tables), "
+              f"iterations {[int(m.iterations) for m in maps]}, "
+              f"results {[hevjax.PIResult.describe(m.result) for m in maps]}", flush=True)
+        return maps, info
+
+    def evaluate(m):
+        r = run_strategy(params, hevjax.SDP(map=m), cycles, name="sdp")
+        r.pop("per_cycle")
+        r["soc_window_ok"] = bool(r["soc_min"] > lo + SOC_BOUND_MARGIN and r["soc_max"] < hi - SOC_BOUND_MARGIN)
+        r["final_soc_ok"] = bool(r["final_soc_min"] >= 0.40)
+        r.update(alpha=float(m.alpha), beta=float(m.beta), iterations=int(m.iterations),
+                 result=hevjax.PIResult.describe(m.result))
+        return r
+
+    alpha_maps, alpha_info = solve(ALPHAS, [ALPHA_BETA] * len(ALPHAS), "alpha sweep")
+    beta_maps, beta_info = solve([BETA_ALPHA] * len(BETAS), BETAS, "beta sweep (7 values)")
+    alpha_rows = [evaluate(m) for m in alpha_maps]
+    beta_rows = [evaluate(m) for m in beta_maps]
+
+    head = ("| alpha | beta | l/100km | corrected | events/min | final SOC mean | final SOC min | SOC min | SOC max "
+            "| window ok | final >= 0.40 | PI iterations |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
+
+    def line(r):
+        return (f"| {r['alpha']:g} | {r['beta']:g} | {r['fuel_l_per_100km']:.3f} | {r['fuel_l_per_100km_corrected']:.3f} "
+                f"| {r['engine_events_per_min']:.2f} | {r['final_soc_mean']:.3f} | {r['final_soc_min']:.3f} "
+                f"| {r['soc_min']:.3f} | {r['soc_max']:.3f} | {r['soc_window_ok']} | {r['final_soc_ok']} "
+                f"| {r['iterations']} |")
+
+    print(f"\nalpha sweep, beta = {ALPHA_BETA:g}:\n\n{head}")
+    for r in alpha_rows:
+        print(line(r))
+    ok = [r["alpha"] for r in alpha_rows if r["soc_window_ok"] and r["final_soc_ok"]]
+    alpha_min = min(ok) if ok else None
+    print(f"\nsmallest alpha meeting the SOC constraints: {alpha_min}")
+    print(f"SOC inside [0.30, 0.70] on every cycle for every alpha > 0 tried: "
+          f"{all(r['soc_min'] >= lo and r['soc_max'] <= hi for r in alpha_rows)}")
+    print(f"\nbeta sweep, alpha = {BETA_ALPHA:g}:\n\n{head}")
+    for r in beta_rows:
+        print(line(r))
+    ok = [r["beta"] for r in beta_rows if r["engine_events_per_min"] <= EVENT_LIMIT]
+    beta_min = min(ok) if ok else None
+    print(f"\nsmallest beta meeting {EVENT_LIMIT:g} events/min: {beta_min}")
+    events = [r["engine_events_per_min"] for r in beta_rows]
+    print(f"events/min non-increasing in beta: {all(b <= a + 1e-9 for a, b in zip(events, events[1:]))}")
+    print(f"\ntiming: alpha sweep {alpha_info['solve_s']:.1f} s for {len(ALPHAS)} maps; beta sweep "
+          f"{beta_info['solve_s']:.1f} s for {len(BETAS)} maps (+ tables {beta_info['build_s']:.1f} s)")
+
+    fig_dir = os.path.join(args.out, "figures")
+
+    def panel(rows, key, xlabel, title, name, logx=False):
+        fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
+        x = [r[key] for r in rows]
+        ax[0].plot(x, [r["fuel_l_per_100km_corrected"] for r in rows], "o-")
+        ax[0].set(xlabel=xlabel, ylabel="fuel, l/100 km (SOC-corrected)")
+        ax[1].plot(x, [r["engine_events_per_min"] for r in rows], "o-")
+        ax[1].set(xlabel=xlabel, ylabel="engine events per minute")
+        ax[2].plot(x, [100 * r["final_soc_mean"] for r in rows], "o-", label="mean")
+        ax[2].plot(x, [100 * r["final_soc_min"] for r in rows], "s--", label="min")
+        ax[2].set(xlabel=xlabel, ylabel="final SOC, %")
+        ax[2].legend()
+        for a in ax:
+            a.grid(alpha=0.3)
+            if logx:
+                a.set_xscale("symlog", linthresh=5e-5)
+        fig.suptitle(title)
+        fig.tight_layout()
+        hevjax._io.save_figure(fig, os.path.join(fig_dir, name))
+
+    panel(alpha_rows, "alpha", "alpha, kg", f"SDP on random100, beta = {ALPHA_BETA:g} (thesis Fig. 3.3)", "sdp_alpha.png")
+    panel(beta_rows, "beta", "beta, kg per event", f"SDP on random100, alpha = {BETA_ALPHA:g} (thesis Fig. 3.8)",
+          "sdp_beta.png", logx=True)
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    ax.plot(events, [r["fuel_l_per_100km_corrected"] for r in beta_rows], "o-")
+    for r in beta_rows:
+        ax.annotate(f"{r['beta']:g}", (r["engine_events_per_min"], r["fuel_l_per_100km_corrected"]), fontsize=7)
+    ax.set(xlabel="engine events per minute", ylabel="fuel, l/100 km (SOC-corrected)",
+           title="SDP: fuel against engine events (thesis Fig. 3.9)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    hevjax._io.save_figure(fig, os.path.join(fig_dir, "sdp_events_fuel.png"))
+    print(f"\nfigures written to {fig_dir}: sdp_alpha.png, sdp_beta.png, sdp_events_fuel.png")
+    if args.json:
+        hevjax._io.write_json(args.json, dict(alpha_sweep=alpha_rows, beta_sweep=beta_rows, alpha_min=alpha_min,
+                                              beta_min=beta_min, alpha_solve_s=alpha_info["solve_s"],
+                                              beta_solve_s=beta_info["solve_s"], build_s=beta_info["build_s"]))
+
+
+if __name__ == "__main__":
+    main()
