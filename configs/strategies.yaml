@@ -22,3 +22,18 @@ sdp:                               # stochastic dynamic programming, thesis 2.39
   acceleration_step_m_s2: 0.25
   acceleration_limit_m_s2: 4.0     # acceleration grid -4 .. 4 m/s^2
   torques: 21                      # engine-torque candidates (plus engine off)
+
+driveability:                      # rules on top of any on-line strategy (thesis chapter 4); each on its own switch
+  minimum_dwell: false             # no engine state change before minimum_dwell_s in the present state
+  minimum_dwell_s: 20.0
+  soc_margin: 0.02                 # SOC within this of 0.30 or 0.70: the rules give way
+  steep_deceleration_m_s2: 1.5     # decelerating at least this forces the engine off (not given by the thesis)
+  noise: false                     # engine off below 20 km/h; torque capped between 20 and 50 km/h
+  noise_engine_off_below_kmh: 20.0
+  noise_torque_cap_until_kmh: 50.0
+  noise_reference_acceleration_m_s2: 1.0   # the cap joins the engine torques needed at 20 and 50 km/h with it
+  high_speed: false                # engine on above 100 km/h, released below 80 km/h
+  high_speed_on_above_kmh: 100.0
+  high_speed_release_below_kmh: 80.0
+  deceleration: false              # engine off after 3 s of negative wheel torque
+  deceleration_after_s: 3.0

@@ -4,7 +4,8 @@ The public API is re-exported here from private modules.
 """
 
 from ._config import VehicleSpec, default_config_path, load_config, load_strategy_config
-from ._control import AbstractController, Heuristic, Thermal
+from ._control import AbstractController, EngineConstraint, Heuristic, Thermal
+from ._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
 from ._optimal import (
     ECMS,
     PMP,

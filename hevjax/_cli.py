@@ -159,6 +159,22 @@ def _calibrate_sdp(args) -> int:
     return 0
 
 
+def _reproduce(args) -> int:
+    from ._io import write_json
+    from ._reproduce import reproduce
+
+    log = _log(args)
+    log(f"hevjax reproduce: the study on random100 -> {args.out} (about 25 minutes on 2 cores)")
+    out = reproduce(args.out, progress=log)
+    if args.json:
+        write_json(args.json, out)
+    if args.json != "-":
+        for key, rows in out["tables"].items():
+            print(f"table {key.replace('_', '.')}: " + "; ".join(
+                f"{r['strategy']} {r['fuel_l_per_100km']:.3f}" for r in rows if "fuel_l_per_100km" in r))
+    return 0
+
+
 def _log(args):
     return (lambda msg: None) if getattr(args, "quiet", False) else (
         lambda msg: print(msg, file=sys.stderr, flush=True))
@@ -362,6 +378,12 @@ def build_parser() -> argparse.ArgumentParser:
     sol.add_argument("--json", default=None, metavar="FILE", help="write a summary as JSON to FILE ('-': stdout)")
     sol.add_argument("--quiet", action="store_true")
     sol.set_defaults(func=_sdp_solve)
+
+    rep = sub.add_parser("reproduce", help="the whole study on random100: every table and figure")
+    rep.add_argument("--out", required=True, metavar="DIR", help="output folder (tables as JSON and Markdown, PNGs)")
+    rep.add_argument("--json", default=None, metavar="FILE", help="also write every table as one JSON")
+    rep.add_argument("--quiet", action="store_true")
+    rep.set_defaults(func=_reproduce)
 
     cyc = sub.add_parser("cycles", help="driving cycles: list, show, generate, fit the driver model")
     csub = cyc.add_subparsers(dest="cycles_command", required=True)

@@ -261,6 +261,10 @@ def _field(key: str, kind: str, factor: float, rule: str | None, x: Any, base_di
         return _number(key, x, rule) * factor
     if kind == "int":
         return _number(key, x, rule, integer=True)
+    if kind == "bool":
+        if not isinstance(x, bool):
+            raise ValueError(f"{key} = {x!r}: must be true or false")
+        return x
     if kind == "auto":  # a number, or the word auto (computed later)
         if x == "auto":
             return None
@@ -455,10 +459,30 @@ class SdpSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class DriveabilitySpec:
+    """Driveability rules (thesis chapter 4), each on its own switch; SI inside."""
+
+    minimum_dwell: bool
+    minimum_dwell_s: float
+    soc_margin: float  # SOC fraction: within it of a window bound, the rules give way
+    steep_deceleration: float  # m/s^2 (> 0): at or beyond it the engine is forced off
+    noise: bool
+    noise_off_below: float  # m/s
+    noise_cap_until: float  # m/s
+    noise_reference_acceleration: float  # m/s^2
+    high_speed: bool
+    high_speed_on_above: float  # m/s
+    high_speed_release_below: float  # m/s
+    deceleration: bool
+    deceleration_after_s: float
+
+
+@dataclasses.dataclass(frozen=True)
 class StrategiesSpec:
     heuristic: HeuristicSpec
     ecms: EcmsSpec
     sdp: SdpSpec
+    driveability: DriveabilitySpec
     source: str
 
 
@@ -487,6 +511,21 @@ _STRATEGY_SCHEMA = {
         "acceleration_limit_m_s2": ("acceleration_limit", "num", 1.0, "pos"),
         "torques": ("torques", "int", 1, "pos"),
     }),
+    "driveability": (DriveabilitySpec, {
+        "minimum_dwell": ("minimum_dwell", "bool", 1, None),
+        "minimum_dwell_s": ("minimum_dwell_s", "num", 1.0, "pos"),
+        "soc_margin": ("soc_margin", "num", 1.0, "unit"),
+        "steep_deceleration_m_s2": ("steep_deceleration", "num", 1.0, "pos"),
+        "noise": ("noise", "bool", 1, None),
+        "noise_engine_off_below_kmh": ("noise_off_below", "num", 1 / 3.6, "pos"),
+        "noise_torque_cap_until_kmh": ("noise_cap_until", "num", 1 / 3.6, "pos"),
+        "noise_reference_acceleration_m_s2": ("noise_reference_acceleration", "num", 1.0, "pos"),
+        "high_speed": ("high_speed", "bool", 1, None),
+        "high_speed_on_above_kmh": ("high_speed_on_above", "num", 1 / 3.6, "pos"),
+        "high_speed_release_below_kmh": ("high_speed_release_below", "num", 1 / 3.6, "pos"),
+        "deceleration": ("deceleration", "bool", 1, None),
+        "deceleration_after_s": ("deceleration_after_s", "num", 1.0, "nonneg"),
+    }),
 }
 
 
@@ -508,6 +547,13 @@ def load_strategy_config(source: str | pathlib.Path | Mapping[str, Any] | None =
     h = raw["heuristic"]
     if not h["soc_low"] < h["soc_high"]:
         raise ValueError(f"heuristic.soc_low = {h['soc_low']!r}: must be < heuristic.soc_high = {h['soc_high']!r}")
+    d = raw["driveability"]
+    if not d["noise_engine_off_below_kmh"] < d["noise_torque_cap_until_kmh"]:
+        raise ValueError(f"driveability.noise_engine_off_below_kmh = {d['noise_engine_off_below_kmh']!r}: must be < "
+                         f"driveability.noise_torque_cap_until_kmh = {d['noise_torque_cap_until_kmh']!r}")
+    if not d["high_speed_release_below_kmh"] <= d["high_speed_on_above_kmh"]:
+        raise ValueError(f"driveability.high_speed_release_below_kmh = {d['high_speed_release_below_kmh']!r}: must "
+                         f"be <= driveability.high_speed_on_above_kmh = {d['high_speed_on_above_kmh']!r}")
     if raw["sdp"]["soc_points"] < 3:
         raise ValueError(f"sdp.soc_points = {raw['sdp']['soc_points']!r}; allowed: an integer >= 3")
     return StrategiesSpec(**sections, source=label)

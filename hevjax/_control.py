@@ -8,6 +8,13 @@ parameters (sweepable, differentiable) with two methods:
   deciding the control of one step of one cycle from the powertrain state.
 
 ``prepare(params)`` returns the vehicle the strategy drives (the default: unchanged).
+
+Driveability rules (:mod:`hevjax._driveability`) wrap a controller and call
+``step_constrained(..., constraint)`` with an :class:`EngineConstraint` (force the
+engine off or on, cap its torque). The default implementation takes the
+controller's own control and, where it breaks the constraint, the admissible
+candidate nearest to it within the constraint; optimising strategies (ECMS, PMP,
+SDP) override it to re-optimise within the constraint.
 """
 
 from __future__ import annotations
@@ -26,13 +33,95 @@ from ._powertrain import (
     Control,
     Demand,
     PowertrainState,
+    Status,
     engine_candidates,
     engine_max_torque,
     engine_optimal_torque,
     engine_torque_for_demand,
     evaluate_candidates,
+    step,
     wheel_demand,
 )
+
+_UNMET = Status.DEMAND_UNMET
+FREE, OFF, ON = -1, 0, 1  # EngineConstraint.force
+
+
+class EngineConstraint(eqx.Module):
+    """What driveability rules impose on one step: ``force`` (-1 free, 0 engine off,
+    1 engine on) and ``torque_cap`` (N m, ``inf``: none) on the engine torque."""
+
+    force: Array
+    torque_cap: Array
+
+    @classmethod
+    def free(cls):
+        return cls(force=jnp.asarray(FREE, jnp.int32), torque_cap=jnp.asarray(jnp.inf))
+
+    @property
+    def active(self):
+        return (self.force != FREE) | jnp.isfinite(self.torque_cap)
+
+    def allows(self, engine_on, torque):
+        """Whether a control satisfies the constraint (broadcasts over candidates)."""
+        state_ok = (self.force == FREE) | (engine_on == (self.force == ON))
+        return state_ok & (~engine_on | (torque <= self.torque_cap * (1 + 1e-12) + 1e-9))
+
+    def combine(self, inner: "EngineConstraint") -> "EngineConstraint":
+        """This (outer) constraint over ``inner``: the outer force wins where it is set."""
+        return EngineConstraint(force=jnp.where(self.force != FREE, self.force, inner.force).astype(jnp.int32),
+                                torque_cap=jnp.minimum(self.torque_cap, inner.torque_cap))
+
+
+def demand_impossible(params, demand, n_torques):
+    """True when even the full engine and motor torque cannot meet the step's wheel demand."""
+    controls = engine_candidates(params, demand, n_torques)
+    full = Control(engine_on=controls.engine_on[-1], engine_torque=controls.engine_torque[-1])
+    state = PowertrainState(soc=params.soc_target, engine_on=jnp.ones((), bool))
+    return (step(params, state, full, demand).status & _UNMET) != 0
+
+
+def admissible(status, full, impossible) -> jax.Array:
+    """Admissible candidates: no Status bit, or -- where the demand cannot be met at all --
+    the full-torque candidate with only the demand unmet."""
+    return (status == 0) | (impossible & (status == _UNMET) & full)
+
+
+def constrained_minimum(params, state, demand, n_torques, score, constraint: EngineConstraint) -> Control:
+    """The admissible candidate of :func:`hevjax.engine_candidates` with the lowest ``score(results,
+    controls)`` among those the constraint allows; if the constraint leaves none, among all
+    admissible ones (the rule gives way); engine off when none is admissible."""
+    controls = engine_candidates(params, demand, n_torques)
+    r = evaluate_candidates(params, state, controls, demand)
+    full = jnp.arange(n_torques + 1) == n_torques
+    ok = admissible(r.status, full, demand_impossible(params, demand, n_torques))
+    allowed = ok & constraint.allows(controls.engine_on, controls.engine_torque)
+    use = jnp.where(allowed.any(), allowed, ok)
+    i = jnp.where(use.any(), jnp.argmin(jnp.where(use, score(r, controls), jnp.inf)), 0)
+    return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
+
+
+def enforce(params, state, demand, control: Control, constraint: EngineConstraint, n_torques: int = 20) -> Control:
+    """``control`` if it satisfies ``constraint``; otherwise the constraint's nearest control
+    (engine forced on: the wanted torque if the engine was on, else the torque that meets the
+    demand with the engine alone; capped), if admissible, else the admissible candidate nearest
+    to it within the constraint (any admissible one if none)."""
+    on = jnp.where(constraint.force == FREE, control.engine_on, constraint.force == ON)
+    torque = jnp.where(control.engine_on, control.engine_torque, engine_torque_for_demand(params, demand))
+    torque = jnp.where(on, jnp.minimum(torque, constraint.torque_cap), 0.0)
+    target = Control(engine_on=on, engine_torque=torque)
+    controls = engine_candidates(params, demand, n_torques)
+    impossible = demand_impossible(params, demand, n_torques)
+    target_ok = admissible(step(params, state, target, demand).status, on & (torque >= controls.engine_torque[-1]),
+                           impossible)
+
+    def distance(r, c):
+        return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
+
+    nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint)
+    fixed = jax.tree_util.tree_map(lambda a, b: jnp.where(target_ok, a, b), target, nearest)
+    keep = constraint.allows(control.engine_on, control.engine_torque)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), control, fixed)
 
 
 class AbstractController(eqx.Module):
@@ -47,6 +136,16 @@ class AbstractController(eqx.Module):
     @abc.abstractmethod
     def step(self, params: VehicleParams, state: PowertrainState, controller_state, demand: Demand):
         raise NotImplementedError
+
+    def step_constrained(self, params: VehicleParams, state: PowertrainState, controller_state, demand: Demand,
+                         constraint: EngineConstraint):
+        """:meth:`step` under driveability constraints (see the module docstring)."""
+        control, controller_state = self.step(params, state, controller_state, demand)
+        return enforce(params, state, demand, control, constraint), controller_state
+
+    def rule_counts(self, controller_state) -> dict:
+        """Counters of driveability rules in ``controller_state`` (name -> int32 scalar); none here."""
+        return {}
 
 
 class Thermal(AbstractController):

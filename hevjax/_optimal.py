@@ -30,14 +30,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._control import AbstractController
+from ._control import AbstractController, EngineConstraint, admissible, constrained_minimum, demand_impossible
 from ._dp import dp_solve
 from ._powertrain import (
     Control,
     PowertrainState,
     Status,
     engine_candidates,
-    evaluate_candidates,
     open_circuit_voltage,
     soc_derivative_current,
     step,
@@ -45,31 +44,15 @@ from ._powertrain import (
 from ._simulate import length_buckets, simulate_per_cycle
 
 _UNMET = Status.DEMAND_UNMET
+__all__ = ["admissible", "demand_impossible"]  # re-exported from hevjax._control
 
 
-def demand_impossible(params, demand, n_torques):
-    """True when even the full engine and motor torque cannot meet the step's wheel demand."""
-    controls = engine_candidates(params, demand, n_torques)
-    full = Control(engine_on=controls.engine_on[-1], engine_torque=controls.engine_torque[-1])
-    state = PowertrainState(soc=params.soc_target, engine_on=jnp.ones((), bool))
-    return (step(params, state, full, demand).status & _UNMET) != 0
-
-
-def admissible(status, full, impossible) -> jax.Array:
-    """Admissible candidates (see the module docstring): no Status bit, or -- where the demand
-    cannot be met at all -- the full-torque candidate with only the demand unmet."""
-    return (status == 0) | (impossible & (status == _UNMET) & full)
-
-
-def _minimise(params, state, demand, n_torques, score) -> Control:
+def _minimise(params, state, demand, n_torques, score, constraint=None) -> Control:
     """The admissible candidate of :func:`hevjax.engine_candidates` with the lowest
-    ``score(results, controls)``; engine off when none is admissible."""
-    controls = engine_candidates(params, demand, n_torques)
-    r = evaluate_candidates(params, state, controls, demand)
-    full = jnp.arange(n_torques + 1) == n_torques
-    ok = admissible(r.status, full, demand_impossible(params, demand, n_torques))
-    i = jnp.where(ok.any(), jnp.argmin(jnp.where(ok, score(r, controls), jnp.inf)), 0)
-    return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
+    ``score(results, controls)`` (within ``constraint`` when given); engine off when none is
+    admissible."""
+    constraint = EngineConstraint.free() if constraint is None else constraint
+    return constrained_minimum(params, state, demand, n_torques, score, constraint)
 
 
 class PMP(AbstractController):
@@ -79,10 +62,13 @@ class PMP(AbstractController):
     n_torques: int = eqx.field(static=True, default=41)
 
     def step(self, params, state, controller_state, demand):
+        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
+
+    def step_constrained(self, params, state, controller_state, demand, constraint):
         def hamiltonian(r, controls):
             return r.fuel + self.costate * (r.soc - state.soc)
 
-        return _minimise(params, state, demand, self.n_torques, hamiltonian), controller_state
+        return _minimise(params, state, demand, self.n_torques, hamiltonian, constraint), controller_state
 
 
 class Replay(AbstractController):
@@ -262,6 +248,10 @@ class ECMS(AbstractController):
     n_torques: int = eqx.field(static=True, default=41)
 
     def step(self, params, state, controller_state, demand):
+        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
+
+    def step_constrained(self, params, state, controller_state, demand, constraint):
+        """Minimises H over the candidates the driveability constraint allows."""
         s = self.s0 - self.kp * (state.soc - params.soc_target)
 
         def equivalent_fuel(r, controls):
@@ -269,7 +259,7 @@ class ECMS(AbstractController):
             chemical = r.open_circuit_voltage * soc_derivative_current(params.battery, r.battery_current)
             return r.fuel + self.psi * event + s * chemical * params.time_step / params.fuel_lhv
 
-        return _minimise(params, state, demand, self.n_torques, equivalent_fuel), controller_state
+        return _minimise(params, state, demand, self.n_torques, equivalent_fuel, constraint), controller_state
 
 
 def default_ecms_factor(params, cycles=None) -> float:

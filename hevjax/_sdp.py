@@ -42,12 +42,28 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._control import AbstractController
+from ._control import (
+    FREE,
+    ON,
+    AbstractController,
+    EngineConstraint,
+    admissible,
+    constrained_minimum,
+    demand_impossible,
+)
 from ._io import write_atomic_bytes
 from ._markov import DriverModel
-from ._optimal import _UNMET, admissible
+from ._optimal import _UNMET
 from ._policy_iteration import AbstractMDP, PISolution, policy_iteration
-from ._powertrain import Control, Demand, PowertrainState, engine_candidates, evaluate_candidates, step
+from ._powertrain import (
+    Control,
+    Demand,
+    PowertrainState,
+    engine_candidates,
+    engine_torque_for_demand,
+    evaluate_candidates,
+    step,
+)
 
 MAP_FORMAT = "hevjax.SDPMap/1"
 SDP_GMRES_RESTART = 40  # Krylov dimension of one GMRES cycle in a policy evaluation
@@ -547,7 +563,8 @@ class SDP(AbstractController):
 
     map: SDPMap
 
-    def step(self, params, state, controller_state, demand):
+    def map_control(self, state, demand) -> Control:
+        """The interpolated map control at the state (no feasibility check)."""
         m = self.map
         g = m.grid
         ix, wx = _axis_weights(g.soc, state.soc)
@@ -564,17 +581,29 @@ class SDP(AbstractController):
         torque = jnp.where(engine_on, jnp.sum(wts * on * m.engine_torque[xi, vi, ai, e]) / jnp.maximum(p_on, 1e-12),
                            0.0)
         wanted = Control(engine_on=engine_on, engine_torque=torque)
-        r = step(params, state, wanted, demand)
-        n = m.n_torques
+        return wanted
+
+    def step(self, params, state, controller_state, demand):
+        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
+
+    def step_constrained(self, params, state, controller_state, demand, constraint):
+        """The map's control (the constraint applied to it), or the admissible candidate nearest
+        to it within the constraint (see the class docstring)."""
+        wanted = self.map_control(state, demand)
+        on = jnp.where(constraint.force == FREE, wanted.engine_on, constraint.force == ON)
+        torque = jnp.where(on, jnp.minimum(jnp.where(wanted.engine_on, wanted.engine_torque,
+                                                     engine_torque_for_demand(params, demand)),
+                                           constraint.torque_cap), 0.0)
+        target = Control(engine_on=on, engine_torque=torque)
+        n = self.map.n_torques
         controls = engine_candidates(params, demand, n)
-        rc = evaluate_candidates(params, state, controls, demand)
-        full = jnp.arange(n + 1) == n
-        impossible = (step(params, state, Control(engine_on=jnp.ones((), bool), engine_torque=controls.engine_torque[-1]),
-                           demand).status & _UNMET) != 0
-        ok = admissible(rc.status, full, impossible)
-        wanted_ok = admissible(r.status, engine_on & (torque >= controls.engine_torque[-1]), impossible)
-        score = jnp.abs(controls.engine_torque - torque) + 1e6 * (controls.engine_on != engine_on)
-        i = jnp.where(ok.any(), jnp.argmin(jnp.where(ok, score, jnp.inf)), 0)
-        chosen = Control(engine_on=jnp.where(wanted_ok, engine_on, controls.engine_on[i]),
-                         engine_torque=jnp.where(wanted_ok, torque, controls.engine_torque[i]))
+        impossible = demand_impossible(params, demand, n)
+        target_ok = admissible(step(params, state, target, demand).status,
+                               on & (torque >= controls.engine_torque[-1]), impossible)
+
+        def distance(r, c):
+            return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
+
+        nearest = constrained_minimum(params, state, demand, n, distance, constraint)
+        chosen = jax.tree_util.tree_map(lambda a, b: jnp.where(target_ok, a, b), target, nearest)
         return chosen, controller_state

@@ -46,6 +46,7 @@ class Summary(eqx.Module):
     saturated_steps: Int[Array, "..."]  # steps with engine torque saturated
     status: Int[Array, "..."]  # OR of every step's Status bits
     pathway: dict  # PATHWAY_KEYS -> summed energies, J (see hevjax._metrics)
+    rules: dict  # driveability-rule counters (name -> count), empty without rules (hevjax._driveability)
 
     @property
     def dwells(self):
@@ -107,12 +108,13 @@ def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory):
         return (state_next, cstate_next, acc), (r if trajectory else None)
 
     xs = (demand, valid, jnp.arange(n, dtype=jnp.int32))
-    (state, _, acc), traj = jax.lax.scan(body, (state0, controller.init(params), acc0), xs)
+    (state, cstate, acc), traj = jax.lax.scan(body, (state0, controller.init(params), acc0), xs)
     summary = Summary(fuel=acc["fuel"], distance=acc["distance"], duration=n_steps * dt, soc_initial=soc0,
                       soc_final=state.soc, soc_min=acc["soc_min"], soc_max=acc["soc_max"],
                       engine_events=acc["events"], dwell_histogram=acc["dwell"], short_dwells=acc["short"],
                       engine_on_time=acc["on_time"], unmet_steps=acc["unmet"], infeasible_steps=acc["infeasible"],
-                      saturated_steps=acc["saturated"], status=acc["status"], pathway=acc["pathway"])
+                      saturated_steps=acc["saturated"], status=acc["status"], pathway=acc["pathway"],
+                      rules=controller.rule_counts(cstate))
     return summary, traj, valid
 
 
@@ -177,8 +179,9 @@ def fuel_l_per_100km(params: VehicleParams, fuel_kg, distance_m):
 
 def to_numpy(summary: Summary) -> dict:
     """Summary leaves as NumPy arrays (host side), ``pathway`` as a dict."""
-    out = {k: np.asarray(v) for k, v in vars(summary).items() if k != "pathway"}
+    out = {k: np.asarray(v) for k, v in vars(summary).items() if k not in ("pathway", "rules")}
     out["pathway"] = {k: np.asarray(v) for k, v in summary.pathway.items()}
+    out["rules"] = {k: np.asarray(v) for k, v in summary.rules.items()}
     return out
 
 

@@ -73,7 +73,9 @@ def _sdp(params, cycles, strategy_config, progress):
     from ._sdp import SDP, cached_sdp_map
 
     spec = load_strategy_config(strategy_config).sdp
-    m, path, was_cached = cached_sdp_map(params, spec, progress=progress)
+    report = None if progress is None else (
+        lambda it, imp: progress(f"policy iteration {int(it)}, cost improvement {float(imp):.2e} kg"))
+    m, path, was_cached = cached_sdp_map(params, spec, progress=report)
     return SDP(map=m), False, dict(alpha=spec.alpha, beta_kg_per_event=spec.beta, map=path, map_cached=was_cached,
                                    map_iterations=int(m.iterations), map_result=int(m.result))
 
@@ -127,8 +129,9 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
     """The study's figures from summaries of runs from several initial SOCs (leading axis:
     run; run 0 is the nominal one), as a JSON-ready dict (see :func:`run_strategy`)."""
     socs = runs["soc_initial"][:, 0]
-    s = {k: v[0] for k, v in runs.items() if k != "pathway"}
+    s = {k: v[0] for k, v in runs.items() if k not in ("pathway", "rules")}
     s["pathway"] = {k: v[0] for k, v in runs["pathway"].items()}
+    rules = {k: v[0] for k, v in runs.get("rules", {}).items()}
     fuel_runs = runs["fuel"]
     dsoc_runs = runs["soc_final"] - runs["soc_initial"]
     corrected = soc_corrected_fuel(fuel_runs, dsoc_runs)
@@ -150,6 +153,7 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
             unmet_s=float(s["unmet_steps"][i] * float(params.time_step)),
             infeasible_steps=int(s["infeasible_steps"][i]), saturated_steps=int(s["saturated_steps"][i]),
             status=Status.describe(int(s["status"][i])),
+            rule_counts={k: int(v[i]) for k, v in rules.items()},
             **{k: _nan_to_none(v[i]) for k, v in eff.items()})
     total = {k: v.sum() for k, v in s["pathway"].items()}
     agg = pathway_efficiencies(total)
@@ -166,6 +170,8 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
         short_dwell_threshold_s=SHORT_DWELL_S,
         dwell_histogram=s["dwell_histogram"].sum(0).tolist(),
         unmet_s=float(s["unmet_steps"].sum() * float(params.time_step)),
+        short_dwell_times=int(s["short_dwells"].sum()),
+        rule_counts={k: int(v.sum()) for k, v in rules.items()},
         **{k: _nan_to_none(v) for k, v in agg.items()},
         soc_correction_initial_socs=socs.tolist(),
         **(info or {}), per_cycle=rows)
@@ -229,8 +235,9 @@ def _sweep_summaries(params, cycles, controllers, infos, name, soc_offsets, buck
     b = params.battery
     out = []
     for j, info in enumerate(infos):
-        per = {key: np.stack([run[key][j] for run in runs]) for key in runs[0] if key != "pathway"}
+        per = {key: np.stack([run[key][j] for run in runs]) for key in runs[0] if key not in ("pathway", "rules")}
         per["pathway"] = {key: np.stack([run["pathway"][key][j] for run in runs]) for key in runs[0]["pathway"]}
+        per["rules"] = {key: np.stack([run["rules"][key][j] for run in runs]) for key in runs[0]["rules"]}
         res = summarize_runs(params, cycles, per, name=name, info=info)
         # the step never lets the SOC leave the window, so the constraint reads: never at its bounds
         res["soc_window_ok"] = bool(per["soc_min"][0].min() > float(b.soc_min) + SOC_BOUND_MARGIN
