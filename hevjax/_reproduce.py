@@ -15,6 +15,7 @@ import dataclasses
 import os
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -81,6 +82,9 @@ def reproduce(out_dir, *, progress=print) -> dict:
     fig_dir = os.path.join(out_dir, "figures")
 
     def log(msg):
+        # compiled programs pile up over the phases (hundreds of executables, each memory-mapped):
+        # release them between phases
+        jax.clear_caches()
         if progress is not None:
             progress(f"[{time.perf_counter() - t_start:6.0f} s] {msg}")
 
@@ -155,7 +159,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
     matched_kp = []
     for k in ECMS_KPS:  # Figure 3.14: psi matched per cycle to 2 events/min
         tgt = np.round(2.0 * np.array([c.duration for c in cycles]) / 60.0)
-        mk = match_psi(params, cycles, tgt, s0=s0, kp=k)
+        mk = match_psi(params, cycles, tgt, s0=s0, kp=k, grid_points=8, iterations=10)
         ck = ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), k), psi=jnp.asarray(mk["psi"]))
         rk = run_strategy(params, ck, cycles, name="ecms", per_cycle=True)
         matched_kp.append(dict(kp=k, fuel=rk["fuel_l_per_100km_corrected"], final_soc=rk["final_soc_mean"],

@@ -433,7 +433,7 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
         m = eqx.tree_at(lambda m: (m.alpha, m.beta), m, (a, b))
         return policy_iteration(m, max_iterations=max_iterations, tolerance=tolerance, restart=SDP_GMRES_RESTART,
                                 max_restarts=SDP_GMRES_CYCLES, evaluation_tolerance=max(10 * tolerance, 1e-8),
-                                initial_policy=pi0, progress=progress if a_arr.size == 1 else None)
+                                initial_policy=pi0, progress=None if batch else progress)
 
     t1 = time.perf_counter()
     dtype = grid.soc.dtype
@@ -444,7 +444,7 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
         for i, (a, b) in enumerate(zip(a_arr, b_arr)):
             sols.append(jax.block_until_ready(solve(mdp, jnp.asarray(a, dtype), jnp.asarray(b, dtype), pi0)))
             pi0 = sols[-1].policy  # warm start: neighbouring weights have close policies
-            if progress is not None and a_arr.size > 1:
+            if progress is not None and batch:
                 progress(i + 1, a_arr.size)
     elif batch_mode == "vmap":
         stacked = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))(mdp, jnp.asarray(a_arr, dtype),

@@ -95,11 +95,25 @@ def build_strategy(name: str, params, cycles, strategy_config=None, progress=Non
 
     On-line strategies are calibrated from the strategy config (default: shipped);
     the off-line ones (``pmp``, ``dp``) are solved on the cycles first and come
-    back as per-cycle controllers.
+    back as per-cycle controllers. The driveability rules switched on in the config
+    wrap the on-line strategies of the study (``ONLINE``); ``info["driveability"]``
+    lists them.
     """
     if name not in _BUILDERS:
         raise ValueError(f"strategy {name!r}; allowed: {', '.join(_BUILDERS)}")
-    return _BUILDERS[name](params, cycles, strategy_config, progress)
+    ctrl, per_cycle, info = _BUILDERS[name](params, cycles, strategy_config, progress)
+    if name in ONLINE:
+        from ._config import load_strategy_config
+        from ._driveability import with_driveability
+
+        rules = load_strategy_config(strategy_config).driveability
+        ctrl = with_driveability(ctrl, rules)
+        info = dict(info, driveability=[k for k in ("minimum_dwell", "noise", "high_speed", "deceleration")
+                                        if getattr(rules, k)])
+    return ctrl, per_cycle, info
+
+
+ONLINE = ("heuristic", "ecms", "sdp")  # the strategies the driveability rules apply to
 
 
 def _nan_to_none(x):

@@ -219,3 +219,23 @@ def test_wrapped_controller_without_rules_is_unchanged(params):
     never = hevjax.HighSpeedRule(inner=ecms, on_above=jnp.asarray(1e3), release_below=jnp.asarray(1e3))
     a, b = hevjax.simulate_cycles(params, ecms, cycles), hevjax.simulate_cycles(params, never, cycles)
     np.testing.assert_array_equal(np.asarray(a.fuel), np.asarray(b.fuel))
+
+
+def test_cli_simulate_with_rules_from_config(tmp_path):
+    import json
+
+    import yaml
+
+    from hevjax._cli import main
+
+    raw = yaml.safe_load(hevjax._config.default_strategies_path().read_text())
+    raw["driveability"]["minimum_dwell"] = True
+    cfg = tmp_path / "strategies.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    out = tmp_path / "sim.json"
+    assert main(["simulate", "--strategy", "ecms", "--cycles", "artemis_urban", "--strategy-config", str(cfg),
+                 "--json", str(out), "--quiet"]) == 0
+    r = json.loads(out.read_text())
+    assert r["driveability"] == ["minimum_dwell"] and r["rule_counts"]["dwell_held_steps"] > 0
+    shorts = sum(v for k, v in r["rule_counts"].items() if k.startswith("short_by"))
+    assert shorts == r["short_dwell_times"]
