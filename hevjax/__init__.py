@@ -3,6 +3,7 @@
 The public API is re-exported here from private modules.
 """
 
+from ._calibrate import GradientCalibration, calibrate_ecms_gradient, relaxed_rollout, relaxed_step
 from ._config import VehicleSpec, default_config_path, load_config, load_strategy_config
 from ._control import AbstractController, EngineConstraint, Heuristic, Thermal
 from ._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
@@ -92,6 +93,8 @@ from ._simulate import (
     stack_controllers,
     to_numpy,
 )
+from ._sharding import device_mesh, resolve_devices
+from ._study import calibrate_ecms, calibrate_sdp, run_strategy
 from . import _io
 from ._validation import engine_fit_report
 

@@ -108,6 +108,11 @@ def _calibrate(args) -> int:
     from ._study import calibrate_ecms
 
     log = _log(args)
+    gradient = args.method == "gradient"
+    args.kp = args.kp if args.kp is not None else ("1" if gradient else "0.3,1,2,3,4,5")
+    args.psi = args.psi if args.psi is not None else ("5e-4" if gradient else "0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3")
+    if gradient:
+        return _calibrate_gradient(args, log)
     kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
     params = load_vehicle(args.config)
     cycles = load_cycles(args.cycles)
@@ -126,6 +131,42 @@ def _calibrate(args) -> int:
                   f"{r['fuel_l_per_100km_corrected']:9.3f} {r['engine_events_per_min']:10.2f} "
                   f"{r['final_soc_mean']:9.3f} {r['final_soc_min']:9.3f} {r['soc_min']:7.3f} {r['soc_max']:7.3f} "
                   f"{'yes' if r['soc_window_ok'] else 'no':>6s} {'yes' if r['final_soc_ok'] else 'no':>10s}")
+    return 0
+
+
+def _calibrate_gradient(args, log) -> int:
+    from ._calibrate import calibrate_ecms_gradient
+    from ._cycles import load_cycles
+    from ._io import write_json
+    from ._params import load_vehicle
+
+    kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
+    if len(kps) != 1 or len(psis) != 1:
+        raise ValueError(f"--method gradient takes one starting --kp and one --psi, got --kp {args.kp!r} --psi "
+                         f"{args.psi!r}; allowed: single numbers (default: the study's k_p 1, psi 5e-4)")
+    params = load_vehicle(args.config)
+    cycles = load_cycles(args.cycles)
+    log(f"hevjax calibrate ecms --method gradient: relaxed ECMS on {len(cycles)} cycle(s), start k_p {kps[0]:g}, "
+        f"psi {psis[0]:g}; {args.outer_iterations} x {args.inner_steps} Adam steps")
+    r = calibrate_ecms_gradient(params, cycles, s0=args.s0, s0_reference=args.s0, kp=kps[0], psi=psis[0],
+                                outer_iterations=args.outer_iterations, inner_steps=args.inner_steps,
+                                learning_rate=args.learning_rate, progress=lambda m: log("  " + m))
+    e = r.exact
+    out = dict(method="gradient", vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
+               s0=r.s0, kp=r.kp, psi_kg_per_event=r.psi, gradient_evaluations=r.gradient_evaluations,
+               exact_evaluations=r.exact_evaluations,
+               strategy_evaluations=r.gradient_evaluations + r.exact_evaluations, restorations=r.restorations,
+               wall_s=r.wall_s, compile_s=r.compile_s, history=r.history, exact=e)
+    if args.json:
+        write_json(args.json, out)
+    if args.json != "-":
+        print(f"{'s0':>7s} {'kp':>6s} {'psi':>8s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} "
+              f"{'min final':>9s} {'SOC min':>7s} {'SOC max':>7s} {'window':>6s} {'final>=0.4':>10s} {'evals':>5s} "
+              f"{'wall s':>6s}")
+        print(f"{r.s0:7.4f} {r.kp:6.3f} {r.psi:8.2g} {e['fuel_l_per_100km']:8.3f} {e['fuel_l_per_100km_corrected']:9.3f} "
+              f"{e['engine_events_per_min']:10.2f} {e['final_soc_min']:9.3f} {e['soc_min']:7.3f} {e['soc_max']:7.3f} "
+              f"{'yes' if e['soc_window_ok'] else 'no':>6s} {'yes' if e['final_soc_ok'] else 'no':>10s} "
+              f"{out['strategy_evaluations']:5d} {r.wall_s:6.1f}")
     return 0
 
 
@@ -347,8 +388,17 @@ def build_parser() -> argparse.ArgumentParser:
     cal = sub.add_parser("calibrate", help="calibration sweeps of a strategy's parameters")
     csub_ = cal.add_subparsers(dest="calibrate_command", required=True)
     ce = csub_.add_parser("ecms", help="a k_p x psi grid of adaptive ECMS, one compiled sweep")
-    ce.add_argument("--kp", default="0.3,1,2,3,4,5", help="comma list of k_p (per unit SOC)")
-    ce.add_argument("--psi", default="0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3", help="comma list of psi (kg per event)")
+    ce.add_argument("--method", default="grid", choices=("grid", "gradient"),
+                    help="grid: every k_p x psi setting; gradient: optax on the relaxed strategy (docs/calibration.md)")
+    ce.add_argument("--kp", default=None,
+                    help="comma list of k_p (per unit SOC); with --method gradient the start (default 0.3,1,2,3,4,5; "
+                         "gradient: 1)")
+    ce.add_argument("--psi", default=None,
+                    help="comma list of psi (kg per event); with --method gradient the start "
+                         "(default 0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3; gradient: 5e-4)")
+    ce.add_argument("--outer-iterations", type=int, default=5, help="gradient: augmented-Lagrangian updates")
+    ce.add_argument("--inner-steps", type=int, default=8, help="gradient: Adam steps per update")
+    ce.add_argument("--learning-rate", type=float, default=0.25, help="gradient: Adam step (scaled coordinates)")
     ce.add_argument("--s0", type=float, default=None, help="equivalence factor (default: from PMP, reference cycles)")
     ce.add_argument("--cycles", default="random100", help="cycles (default: random100)")
     ce.add_argument("--config", default=None, help="vehicle YAML")

@@ -250,14 +250,23 @@ class ECMS(AbstractController):
     def step(self, params, state, controller_state, demand):
         return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
 
+    def equivalent_fuel(self, params, soc, engine_on, results, controls):
+        """H (kg) of every candidate at SOC ``soc`` with the engine in state ``engine_on``.
+
+        ``engine_on`` may be a probability in [0, 1] (the relaxation of
+        :mod:`hevjax._calibrate`): the event term is then the probability of an event,
+        ``on (1 - p) + (1 - on) p``, which is the indicator for ``p`` in {0, 1}."""
+        s = self.s0 - self.kp * (soc - params.soc_target)
+        dtype = results.fuel.dtype
+        on, before = controls.engine_on.astype(dtype), jnp.asarray(engine_on).astype(dtype)
+        event = on * (1 - before) + (1 - on) * before
+        chemical = results.open_circuit_voltage * soc_derivative_current(params.battery, results.battery_current)
+        return results.fuel + self.psi * event + s * chemical * params.time_step / params.fuel_lhv
+
     def step_constrained(self, params, state, controller_state, demand, constraint):
         """Minimises H over the candidates the driveability constraint allows."""
-        s = self.s0 - self.kp * (state.soc - params.soc_target)
-
         def equivalent_fuel(r, controls):
-            event = (controls.engine_on != state.engine_on).astype(r.fuel.dtype)
-            chemical = r.open_circuit_voltage * soc_derivative_current(params.battery, r.battery_current)
-            return r.fuel + self.psi * event + s * chemical * params.time_step / params.fuel_lhv
+            return self.equivalent_fuel(params, state.soc, state.engine_on, r, controls)
 
         return _minimise(params, state, demand, self.n_torques, equivalent_fuel, constraint), controller_state
 

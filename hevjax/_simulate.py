@@ -10,6 +10,12 @@ Batching is decided here and only here:
   shape ``(sweep, cycle)``. One call, one compilation for the whole sweep.
 * :func:`simulate_initial_soc` sweeps the initial SOC instead (the runs the
   SOC-corrected fuel needs).
+
+With more than one JAX device each of them shards its batch over the devices
+(``devices=None``: all; see :mod:`hevjax._sharding`): the cycle axis, padded with
+dummy cycles, or for a sweep with at least as many settings as devices the
+sweep axis; the padding is dropped from the result. With one device they are
+plain jitted calls.
 """
 
 from __future__ import annotations
@@ -25,6 +31,16 @@ from ._cycles import CycleBatch
 from ._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, dwell_bin, pathway_energies
 from ._params import VehicleParams
 from ._powertrain import PowertrainState, Status, StepResult, cycle_demand, mean_speed, step
+from ._sharding import (
+    leading_size,
+    pad_cycles,
+    pad_leading,
+    padded_size,
+    replicate,
+    shard_leading,
+    sharding_mesh,
+    unpad,
+)
 
 
 class Summary(eqx.Module):
@@ -128,42 +144,103 @@ def _run(params, controller, cycles, trajectory, initial_soc, per_cycle=False):
 
 
 @eqx.filter_jit
+def _simulate(params, controller, cycles, trajectory=False, initial_soc=None):
+    return _run(params, controller, cycles, trajectory, initial_soc)
+
+
+@eqx.filter_jit
+def _simulate_per_cycle(params, controllers, cycles, trajectory=False, initial_soc=None):
+    return _run(params, controllers, cycles, trajectory, initial_soc, per_cycle=True)
+
+
+@eqx.filter_jit
+def _simulate_sweep(params, controllers, cycles, initial_soc=None):
+    return jax.vmap(lambda c: _run(params, c, cycles, False, initial_soc))(controllers)
+
+
+@eqx.filter_jit
+def _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle=False):
+    return jax.vmap(lambda s: _run(params, controller, cycles, False, s, per_cycle))(jnp.asarray(initial_socs))
+
+
+def _on_cycle_axis(mesh, cycles, controller, per_cycle, initial_soc):
+    """Pad and place a call's inputs for sharding over the cycle axis: ``(n, cycles, controller, soc)``."""
+    n = cycles.n_steps.shape[0]
+    size = padded_size(n, mesh.size)
+    cycles = shard_leading(pad_cycles(cycles, size), mesh)
+    controller = shard_leading(pad_leading(controller, size), mesh) if per_cycle else replicate(controller, mesh)
+    if initial_soc is not None and np.ndim(initial_soc) >= 1:  # one initial SOC per cycle
+        initial_soc = shard_leading(pad_leading(jnp.asarray(initial_soc), size), mesh)
+    else:
+        initial_soc = replicate(initial_soc, mesh)
+    return n, cycles, controller, initial_soc
+
+
 def simulate(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
-             trajectory: bool = False, initial_soc=None) -> Solution:
+             trajectory: bool = False, initial_soc=None, *, devices=None) -> Solution:
     """Run ``controller`` on every cycle of ``cycles``; one compilation per shape.
 
     ``trajectory`` (static) also returns every step's :class:`StepResult`, shape
     ``(batch, n_steps)``; by default only the :class:`Summary` is kept.
     ``initial_soc``: scalar or ``(batch,)``; default ``params.soc_initial``.
+    ``devices``: the devices to shard the cycle axis over (``None``: all of ``jax.devices()``;
+    ``1``: none; see :func:`hevjax._sharding.resolve_devices`). With several devices the batch
+    is padded with dummy cycles to a multiple of their count and the padding is dropped from
+    the result; with one device the call is a plain jitted call.
     """
-    return _run(params, controller, cycles, trajectory, initial_soc)
+    mesh = sharding_mesh(devices, params, controller, cycles, initial_soc)
+    if mesh is None:
+        return _simulate(params, controller, cycles, trajectory, initial_soc)
+    n, cycles, controller, initial_soc = _on_cycle_axis(mesh, cycles, controller, False, initial_soc)
+    return unpad(_simulate(replicate(params, mesh), controller, cycles, trajectory, initial_soc), n, axis=0)
 
 
-@eqx.filter_jit
 def simulate_per_cycle(params: VehicleParams, controllers: AbstractController, cycles: CycleBatch,
-                       trajectory: bool = False, initial_soc=None) -> Solution:
+                       trajectory: bool = False, initial_soc=None, *, devices=None) -> Solution:
     """Like :func:`simulate`, with one controller per cycle: every array leaf of ``controllers``
-    carries the cycle axis (a co-state per cycle, a replayed control sequence per cycle)."""
-    return _run(params, controllers, cycles, trajectory, initial_soc, per_cycle=True)
+    carries the cycle axis (a co-state per cycle, a replayed control sequence per cycle).
+    ``devices``: as :func:`simulate` (padding repeats the last cycle's controller)."""
+    mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
+    if mesh is None:
+        return _simulate_per_cycle(params, controllers, cycles, trajectory, initial_soc)
+    n, cycles, controllers, initial_soc = _on_cycle_axis(mesh, cycles, controllers, True, initial_soc)
+    sol = _simulate_per_cycle(replicate(params, mesh), controllers, cycles, trajectory, initial_soc)
+    return unpad(sol, n, axis=0)
 
 
-@eqx.filter_jit
 def simulate_sweep(params: VehicleParams, controllers: AbstractController, cycles: CycleBatch,
-                   initial_soc=None) -> Solution:
+                   initial_soc=None, *, devices=None) -> Solution:
     """Run a batch of controllers (every array leaf with a leading sweep axis) on every cycle.
 
     Summary leaves get shape ``(sweep, batch)``. Build the batch with :func:`stack_controllers`.
+    ``devices``: as :func:`simulate`; with at least as many settings as devices the sweep axis
+    is sharded (padded by repeating the last setting), otherwise the cycle axis.
     """
-    return jax.vmap(lambda c: _run(params, c, cycles, False, initial_soc))(controllers)
+    mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
+    if mesh is None:
+        return _simulate_sweep(params, controllers, cycles, initial_soc)
+    m = leading_size(controllers)
+    if m >= mesh.size:
+        size = padded_size(m, mesh.size)
+        sol = _simulate_sweep(replicate(params, mesh), shard_leading(pad_leading(controllers, size), mesh),
+                              replicate(cycles, mesh), replicate(initial_soc, mesh))
+        return unpad(sol, m, axis=0)
+    n, cycles, controllers, initial_soc = _on_cycle_axis(mesh, cycles, controllers, False, initial_soc)
+    return unpad(_simulate_sweep(replicate(params, mesh), controllers, cycles, initial_soc), n, axis=1)
 
 
-@eqx.filter_jit
 def simulate_initial_soc(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
-                         initial_socs, per_cycle: bool = False) -> Solution:
+                         initial_socs, per_cycle: bool = False, *, devices=None) -> Solution:
     """Run ``controller`` from each initial SOC of ``initial_socs`` (shape ``(runs,)``); summaries ``(runs, batch)``.
 
-    ``per_cycle`` (static): the controller carries one set of parameters per cycle (leading axis)."""
-    return jax.vmap(lambda s: _run(params, controller, cycles, False, s, per_cycle))(jnp.asarray(initial_socs))
+    ``per_cycle`` (static): the controller carries one set of parameters per cycle (leading axis).
+    ``devices``: as :func:`simulate` (the cycle axis is sharded)."""
+    mesh = sharding_mesh(devices, params, controller, cycles, initial_socs)
+    if mesh is None:
+        return _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle)
+    n, cycles, controller, _ = _on_cycle_axis(mesh, cycles, controller, per_cycle, None)
+    sol = _simulate_initial_soc(replicate(params, mesh), controller, cycles, replicate(initial_socs, mesh), per_cycle)
+    return unpad(sol, n, axis=1)
 
 
 def stack_controllers(controllers: list) -> AbstractController:
@@ -206,12 +283,16 @@ def length_buckets(cycles: list, bucket_steps: int = 600) -> list[tuple[np.ndarr
 
 
 def simulate_cycles(params: VehicleParams, controller: AbstractController, cycles: list, *,
-                    bucket_steps: int = 600, runner=None, per_cycle: bool = False, **kwargs) -> Summary:
+                    bucket_steps: int = 600, runner=None, per_cycle: bool = False, devices=None,
+                    **kwargs) -> Summary:
     """:func:`simulate` (or ``runner``, e.g. :func:`simulate_initial_soc`) over a list of cycles in
     length buckets; the summaries are put back in the order of ``cycles`` (cycle axis last).
 
     ``per_cycle``: the controller's array leaves carry the cycle axis (in the order of ``cycles``);
-    each bucket gets its slice."""
+    each bucket gets its slice. ``devices``: passed on to the runner when given (the runners of
+    this module shard over all devices by default; see :func:`simulate`)."""
+    if devices is not None:
+        kwargs["devices"] = devices
     if runner is None:
         runner = simulate_per_cycle if per_cycle else simulate
     elif per_cycle:

@@ -123,17 +123,20 @@ def _nan_to_none(x):
 
 def run_strategy(params, controller: AbstractController, cycles: list, *, name: str = "",
                  soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200, per_cycle: bool = False,
-                 info: dict | None = None) -> dict:
+                 info: dict | None = None, devices=None) -> dict:
     """Simulate ``controller`` on ``cycles`` and reduce to the study's figures (JSON-ready dict).
 
     Runs the nominal simulation from ``params.soc_initial`` and, for the
     SOC-corrected fuel, one run per initial-SOC offset (see hevjax._metrics).
+    ``devices``: the devices to shard the cycles over (``None``: all; ``1``: none; see
+    :func:`hevjax.simulate`).
     """
     t0 = time.perf_counter()
     x0 = float(params.soc_initial)
     socs = np.asarray([x0, *(x0 + o for o in soc_offsets)], float)
     runs = to_numpy(simulate_cycles(params, controller, cycles, bucket_steps=bucket_steps,
-                                    runner=simulate_initial_soc, initial_socs=socs, per_cycle=per_cycle))
+                                    runner=simulate_initial_soc, initial_socs=socs, per_cycle=per_cycle,
+                                    devices=devices))
     out = summarize_runs(params, cycles, runs, name=name or type(controller).__name__.lower(), info=info)
     out["wall_s"] = time.perf_counter() - t0
     return out
@@ -220,9 +223,12 @@ def table(results: dict) -> str:
 
 
 def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int = 41,
-                   soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200, progress=None) -> list[dict]:
+                   soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200, progress=None,
+                   devices=None) -> list[dict]:
     """A (k_p, psi) grid of ECMS settings on ``cycles``: one compiled sweep per initial SOC and
-    length bucket. Returns one :func:`summarize_runs` dict per setting, with ``kp``, ``psi``,
+    length bucket, sharded over ``devices`` (``None``: all; ``1``: none): over the settings when
+    there are at least as many as devices, else over the cycles (see :func:`hevjax.simulate_sweep`).
+    Returns one :func:`summarize_runs` dict per setting, with ``kp``, ``psi``,
     ``soc_window_ok`` (no cycle comes within ``SOC_BOUND_MARGIN`` of a bound of the SOC window:
     the step never lets the SOC leave it, so reaching a bound is what the thesis calls a
     violation) and ``final_soc_ok`` (every final SOC >= 0.40, thesis 3.2)."""
@@ -233,17 +239,19 @@ def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int =
     controllers = stack_controllers([ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(k), psi=jnp.asarray(q),
                                           n_torques=n_torques) for k, q in grid])
     infos = [dict(s0=s0, kp=k, psi_kg_per_event=q) for k, q in grid]
-    return _sweep_summaries(params, cycles, controllers, infos, "ecms", soc_offsets, bucket_steps, progress)
+    return _sweep_summaries(params, cycles, controllers, infos, "ecms", soc_offsets, bucket_steps, progress,
+                            devices)
 
 
-def _sweep_summaries(params, cycles, controllers, infos, name, soc_offsets, bucket_steps, progress):
-    """One compiled sweep of stacked ``controllers`` per initial SOC; one summary per setting
-    with ``soc_window_ok`` and ``final_soc_ok`` (see :func:`calibrate_ecms`)."""
+def _sweep_summaries(params, cycles, controllers, infos, name, soc_offsets, bucket_steps, progress, devices=None):
+    """One compiled sweep of stacked ``controllers`` per initial SOC (sharded over ``devices``, see
+    :func:`hevjax.simulate_sweep`); one summary per setting with ``soc_window_ok`` and
+    ``final_soc_ok`` (see :func:`calibrate_ecms`)."""
     x0 = float(params.soc_initial)
     runs = []
     for r, soc in enumerate([x0, *(x0 + o for o in soc_offsets)]):
         runs.append(to_numpy(simulate_cycles(params, controllers, cycles, bucket_steps=bucket_steps,
-                                             runner=simulate_sweep, initial_soc=soc)))
+                                             runner=simulate_sweep, initial_soc=soc, devices=devices)))
         if progress is not None:
             progress(r + 1, 1 + len(soc_offsets))
     b = params.battery
@@ -262,12 +270,13 @@ def _sweep_summaries(params, cycles, controllers, infos, name, soc_offsets, buck
 
 
 def calibrate_sdp(params, cycles: list, alphas, betas, *, spec=None, model=None, soc_offsets=SOC_CORRECTION_OFFSETS,
-                  bucket_steps: int = 1200, progress=None) -> list[dict]:
+                  bucket_steps: int = 1200, progress=None, devices=None) -> list[dict]:
     """An (alpha, beta) grid of SDP maps (thesis 3.2.1), solved in one :func:`hevjax.sdp_solve`
     call (one compilation, warm-started in sequence) and simulated as one compiled sweep per
     initial SOC. ``spec``: the grid and torques (default: the shipped ``sdp`` section).
     Returns one summary per setting, as :func:`calibrate_ecms`, with ``alpha``, ``beta``
-    and the map's ``map_iterations`` and ``map_result``."""
+    and the map's ``map_iterations`` and ``map_result``. ``devices``: as :func:`calibrate_ecms`
+    (the simulations only; the maps are solved as without it)."""
     from ._config import load_strategy_config
     from ._sdp import SDP, sdp_grid, sdp_solve
 
@@ -284,4 +293,4 @@ def calibrate_sdp(params, cycles: list, alphas, betas, *, spec=None, model=None,
     infos = [dict(alpha=a, beta_kg_per_event=b, map_iterations=int(m.iterations), map_result=int(m.result),
                   map_solve_s=info["solve_s"] / len(maps)) for (a, b), m in zip(grid, maps)]
     return _sweep_summaries(params, cycles, controllers, infos, "sdp", soc_offsets, bucket_steps,
-                            None if progress is None else (lambda r, n: progress("simulation", r, n)))
+                            None if progress is None else (lambda r, n: progress("simulation", r, n)), devices)

@@ -1,0 +1,107 @@
+"""Gradient-based ECMS calibration: the relaxation tends to the exact strategy, its gradient is right,
+the optimiser's result is judged by the exact ECMS, and the CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import hevjax
+from hevjax._calibrate import ecms_from_vector, relaxed_rollout
+from hevjax._cli import main
+
+S0 = 2.9731
+
+
+@pytest.fixture(scope="module")
+def short(params):
+    """The first 400 s of WLTC class 3b, as a one-cycle batch."""
+    c = hevjax.load_cycle("wltc_class3b")
+    cycle = hevjax.Cycle("wltc_400", c.speed[:401], c.slope[:401])
+    return cycle, hevjax.batch_cycles([cycle])
+
+
+@pytest.fixture(scope="module")
+def rollout(params, short):
+    _, b = short
+    return jax.jit(lambda z, tau: relaxed_rollout(params, ecms_from_vector(z, S0), b.speed[0], b.slope[0],
+                                                  b.n_steps[0], params.soc_initial, tau))
+
+
+@settings(max_examples=6)
+@given(kp=st.floats(0.0, 6.0), psi=st.sampled_from([0.0, 5e-5, 2e-4, 5e-4]), ds0=st.floats(-0.1, 0.1))
+def test_relaxation_tends_to_the_exact_ecms(params, short, rollout, kp, psi, ds0):
+    _, b = short
+    exact = hevjax.simulate(params, hevjax.ECMS(s0=jnp.asarray(S0 + ds0), kp=jnp.asarray(kp), psi=jnp.asarray(psi)),
+                            b).summary
+    t = rollout(jnp.asarray([ds0 / 0.02, kp, psi / 1e-4]), 1e-14)
+    assert float(t.fuel) == pytest.approx(float(exact.fuel[0]), rel=1e-6)
+    assert float(t.soc_final) == pytest.approx(float(exact.soc_final[0]), abs=1e-7)
+    assert float(t.engine_events) == pytest.approx(int(exact.engine_events[0]), abs=1e-3)
+    assert float(t.soc_min) == pytest.approx(float(exact.soc_min[0]), abs=1e-7)
+
+
+def test_relaxed_gradient_matches_finite_differences(params, rollout):
+    def objective(z):
+        t = rollout(z, 2e-5)
+        return t.fuel - 0.1 * t.soc_final
+
+    z = jnp.asarray([0.5, 2.0, 1.5])
+    grad = jax.grad(objective)(z)
+    assert np.all(np.isfinite(np.asarray(grad)))
+    for i, h in enumerate([0.05, 0.05, 0.05]):
+        e = jnp.zeros(3).at[i].set(h)
+        fd = (objective(z + e) - objective(z - e)) / (2 * h)
+        assert float(grad[i]) == pytest.approx(float(fd), rel=0.1, abs=2e-7)
+
+
+def test_relaxation_keeps_soc_in_window_and_is_smooth_in_psi(params, rollout):
+    lo = params.battery.soc_min
+    for psi in (0.0, 1.0, 5.0):
+        t = rollout(jnp.asarray([0.0, 0.0, psi]), 1e-5)
+        assert float(lo) <= float(t.soc_min) and float(t.soc_max) <= float(params.battery.soc_max)
+    events = [float(rollout(jnp.asarray([0.0, 2.0, q]), 1e-5).engine_events) for q in np.linspace(0, 5, 6)]
+    assert np.all(np.diff(events) < 0.5)  # more event cost, (expected) events do not rise
+
+
+def test_gradient_calibration_is_judged_by_the_exact_strategy(params, short):
+    cycle, _ = short
+    r = hevjax.calibrate_ecms_gradient(params, [cycle], s0=S0, s0_reference=S0, kp=1.0, psi=5e-4,
+                                       outer_iterations=2, inner_steps=2)
+    assert r.gradient_evaluations == 4 + 2 * r.restorations
+    assert r.exact_evaluations == 3 * (1 + r.restorations)
+    assert len(r.history) == r.gradient_evaluations
+    assert r.kp >= 0 and r.psi >= 0
+    exact = hevjax.calibrate_ecms(params, [cycle], [r.kp], [r.psi], s0=r.s0)[0]
+    assert exact["fuel_l_per_100km_corrected"] == pytest.approx(r.exact["fuel_l_per_100km_corrected"], rel=1e-12)
+    assert r.exact["soc_window_ok"] == exact["soc_window_ok"]
+    assert all(np.isfinite([h["lagrangian"], h["objective_l_per_100km"], h["max_violation"]]).all()
+               for h in r.history)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(outer_iterations=0), "outer_iterations 0"),
+    (dict(temperature=(1e-5, 0.0)), "temperature"),
+    (dict(kp=-1.0), "start kp -1.0"),
+])
+def test_gradient_calibration_rejects_bad_arguments(params, short, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        hevjax.calibrate_ecms_gradient(params, [short[0]], s0=S0, s0_reference=S0, **kwargs)
+
+
+def test_cli_calibrate_gradient(tmp_path, capsys):
+    out = tmp_path / "g.json"
+    rc = main(["calibrate", "ecms", "--method", "gradient", "--cycles", "nedc", "--s0", "2.9731",
+               "--outer-iterations", "1", "--inner-steps", "2", "--json", str(out), "--quiet"])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert data["method"] == "gradient" and data["strategy_evaluations"] == (2 + 3) * (1 + data["restorations"])
+    assert {"s0", "kp", "psi_kg_per_event", "exact", "history", "wall_s"} <= set(data)
+    assert "window" in capsys.readouterr().out
+    rc = main(["calibrate", "ecms", "--method", "gradient", "--kp", "1,2", "--cycles", "nedc", "--quiet"])
+    assert rc == 2
+    assert "--method gradient takes one starting --kp" in capsys.readouterr().err
