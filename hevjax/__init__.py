@@ -93,6 +93,19 @@ from ._simulate import (
     stack_controllers,
     to_numpy,
 )
+from ._sdp_mlp import (
+    SDPMLP,
+    PolicyNet,
+    PolicyTraining,
+    SDPPolicy,
+    cached_sdp_policy,
+    fit_sdp_policy,
+    load_sdp_policy,
+    policy_nbytes,
+    save_sdp_policy,
+    size_report,
+    visit_weights,
+)
 from ._sharding import device_mesh, resolve_devices
 from ._study import calibrate_ecms, calibrate_sdp, run_strategy
 from . import _io

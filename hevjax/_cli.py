@@ -41,6 +41,9 @@ def _run_strategies(args, names, default_cycles):
                 " compiling on first use) ...")
         if name == "sdp":
             log(f"{tag}: the SDP map (solved on first use, about a minute, then cached) ...")
+        if name == "sdp-mlp":
+            log(f"{tag}: the MLP policy (map solved and network fitted on first use, about two minutes, "
+                "then cached) ...")
         ctrl, per_cycle, info = build_strategy(
             name, params, cycles, args.strategy_config,
             progress=lambda *a, tag=tag: log(f"{tag}: ... {'/'.join(str(x) for x in a)}"))

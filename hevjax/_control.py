@@ -124,6 +124,29 @@ def enforce(params, state, demand, control: Control, constraint: EngineConstrain
     return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), control, fixed)
 
 
+def feasible_control(params, state, demand, wanted: Control, constraint: EngineConstraint, n_torques: int) -> Control:
+    """The feasibility fallback of the map-reading controllers (:class:`hevjax.SDP`, the MLP policy):
+    the constraint applied to ``wanted`` (engine forced on without a wanted torque: the torque
+    that meets the demand with the engine alone; capped), if admissible at the actual state;
+    else the admissible candidate of :func:`hevjax.engine_candidates` (``n_torques``) nearest to
+    it within the constraint (same engine state first; engine off if nothing is admissible)."""
+    on = jnp.where(constraint.force == FREE, wanted.engine_on, constraint.force == ON)
+    torque = jnp.where(on, jnp.minimum(jnp.where(wanted.engine_on, wanted.engine_torque,
+                                                 engine_torque_for_demand(params, demand)),
+                                       constraint.torque_cap), 0.0)
+    target = Control(engine_on=on, engine_torque=torque)
+    controls = engine_candidates(params, demand, n_torques)
+    impossible = demand_impossible(params, demand, n_torques)
+    target_ok = admissible(step(params, state, target, demand).status,
+                           on & (torque >= controls.engine_torque[-1]), impossible)
+
+    def distance(r, c):
+        return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
+
+    nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(target_ok, a, b), target, nearest)
+
+
 class AbstractController(eqx.Module):
     """Base class of the on-line strategies."""
 

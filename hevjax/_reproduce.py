@@ -81,10 +81,11 @@ def reproduce(out_dir, *, progress=print) -> dict:
     os.makedirs(os.path.join(out_dir, "figures"), exist_ok=True)
     fig_dir = os.path.join(out_dir, "figures")
 
-    def log(msg):
+    def log(msg, new_phase=True):
         # compiled programs pile up over the phases (hundreds of executables, each memory-mapped):
-        # release them between phases
-        jax.clear_caches()
+        # release them between phases, not inside one (the maps of a batch share their program)
+        if new_phase:
+            jax.clear_caches()
         if progress is not None:
             progress(f"[{time.perf_counter() - t_start:6.0f} s] {msg}")
 
@@ -112,7 +113,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
         if todo:
             t = time.perf_counter()
             ms, _ = sdp_solve(params, model, grid, alpha=[a for a, _ in todo], beta=[b for _, b in todo], n_torques=n_t,
-                              progress=lambda i, n: log(f"  {label}: map {i}/{n}"))
+                              progress=lambda i, n: log(f"  {label}: map {i}/{n}", new_phase=False))
             maps.update(dict(zip(todo, ms)))
             log(f"  {label}: {len(todo)} maps in {time.perf_counter() - t:.0f} s, results "
                 f"{sorted({int(m.result) for m in ms})} (0 = converged)")

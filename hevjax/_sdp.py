@@ -42,15 +42,7 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._control import (
-    FREE,
-    ON,
-    AbstractController,
-    EngineConstraint,
-    admissible,
-    constrained_minimum,
-    demand_impossible,
-)
+from ._control import AbstractController, EngineConstraint, admissible, feasible_control
 from ._io import write_atomic_bytes
 from ._markov import DriverModel
 from ._optimal import _UNMET
@@ -60,7 +52,6 @@ from ._powertrain import (
     Demand,
     PowertrainState,
     engine_candidates,
-    engine_torque_for_demand,
     evaluate_candidates,
     step,
 )
@@ -589,21 +580,5 @@ class SDP(AbstractController):
     def step_constrained(self, params, state, controller_state, demand, constraint):
         """The map's control (the constraint applied to it), or the admissible candidate nearest
         to it within the constraint (see the class docstring)."""
-        wanted = self.map_control(state, demand)
-        on = jnp.where(constraint.force == FREE, wanted.engine_on, constraint.force == ON)
-        torque = jnp.where(on, jnp.minimum(jnp.where(wanted.engine_on, wanted.engine_torque,
-                                                     engine_torque_for_demand(params, demand)),
-                                           constraint.torque_cap), 0.0)
-        target = Control(engine_on=on, engine_torque=torque)
-        n = self.map.n_torques
-        controls = engine_candidates(params, demand, n)
-        impossible = demand_impossible(params, demand, n)
-        target_ok = admissible(step(params, state, target, demand).status,
-                               on & (torque >= controls.engine_torque[-1]), impossible)
-
-        def distance(r, c):
-            return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
-
-        nearest = constrained_minimum(params, state, demand, n, distance, constraint)
-        chosen = jax.tree_util.tree_map(lambda a, b: jnp.where(target_ok, a, b), target, nearest)
-        return chosen, controller_state
+        return feasible_control(params, state, demand, self.map_control(state, demand), constraint,
+                                self.map.n_torques), controller_state

@@ -80,6 +80,18 @@ def _sdp(params, cycles, strategy_config, progress):
                                    map_iterations=int(m.iterations), map_result=int(m.result))
 
 
+def _sdp_mlp(params, cycles, strategy_config, progress):
+    from ._config import load_strategy_config
+    from ._sdp_mlp import SDPMLP, cached_sdp_policy, read_policy_info
+
+    spec = load_strategy_config(strategy_config).sdp
+    policy, path, was_cached = cached_sdp_policy(params, spec, progress=progress)
+    sizes = read_policy_info(path).get("sizes", {})
+    return SDPMLP(policy=policy), False, dict(alpha=spec.alpha, beta_kg_per_event=spec.beta, policy=path,
+                                              policy_cached=was_cached, policy_bytes=sizes.get("policy_bytes"),
+                                              policy_share_of_map=sizes.get("share_of_map"))
+
+
 _BUILDERS = {
     "thermal": lambda params, cycles, cfg, progress: (Thermal(), False, {}),
     "ecms": _ecms,
@@ -87,6 +99,7 @@ _BUILDERS = {
     "pmp": _pmp,
     "dp": _dp,
     "sdp": _sdp,
+    "sdp-mlp": _sdp_mlp,
 }
 
 
@@ -113,7 +126,7 @@ def build_strategy(name: str, params, cycles, strategy_config=None, progress=Non
     return ctrl, per_cycle, info
 
 
-ONLINE = ("heuristic", "ecms", "sdp")  # the strategies the driveability rules apply to
+ONLINE = ("heuristic", "ecms", "sdp", "sdp-mlp")  # the strategies the driveability rules apply to
 
 
 def _nan_to_none(x):

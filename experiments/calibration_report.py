@@ -1,0 +1,118 @@
+"""Gradient-based against grid calibration of adaptive ECMS on random100 (docs/calibration.md).
+
+Grid: the 6 x 7 (k_p, psi) sweep of the ECMS issue (`hevjax calibrate ecms`), judged by the
+exact strategy with the SOC correction (3 initial SOCs per setting); the best setting is the
+one of lowest SOC-corrected fuel among those meeting both SOC constraints.
+Gradient: `hevjax.calibrate_ecms_gradient` from the study's calibration (k_p = 1,
+psi = 5e-4), s0 free, then judged by the same exact evaluation.
+
+Both start after s0 is known (PMP on the reference cycles, not counted in either wall time).
+Writes --out (JSON) and prints the table of docs/calibration.md.
+
+    python experiments/calibration_report.py --out /tmp/calibration.json [--plot docs/figures/calibration_gradient.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import hevjax  # noqa: E402
+from hevjax._io import save_figure, write_json  # noqa: E402
+
+KPS = (0.3, 1, 2, 3, 4, 5)
+PSIS = (0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--plot", default=None, help="PNG of the gradient history")
+    ap.add_argument("--cycles", default="random100")
+    args = ap.parse_args()
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    params = hevjax.load_vehicle()
+    cycles = hevjax.load_cycles(args.cycles)
+    s0 = hevjax.default_ecms_factor(params)
+    log(f"s0 (PMP on the reference cycles) {s0:.4f}")
+
+    t0 = time.perf_counter()
+    grid = hevjax.calibrate_ecms(params, cycles, KPS, PSIS, s0=s0)
+    grid_s = time.perf_counter() - t0
+    ok = [r for r in grid if r["soc_window_ok"] and r["final_soc_ok"]]
+    best = min(ok, key=lambda r: r["fuel_l_per_100km_corrected"])
+    log(f"grid: {len(grid)} settings in {grid_s:.1f} s; best meeting the constraints k_p {best['kp']}, psi "
+        f"{best['psi_kg_per_event']}: {best['fuel_l_per_100km_corrected']:.4f} l/100km corrected")
+
+    g = hevjax.calibrate_ecms_gradient(params, cycles, s0=s0, s0_reference=s0, kp=1.0, psi=5e-4,
+                                       progress=lambda m: log("  " + m))
+    e = g.exact
+    gap = 100 * (e["fuel_l_per_100km_corrected"] / best["fuel_l_per_100km_corrected"] - 1)
+
+    def row(r):
+        return dict(fuel_l_per_100km=r["fuel_l_per_100km"], fuel_l_per_100km_corrected=r["fuel_l_per_100km_corrected"],
+                    engine_events_per_min=r["engine_events_per_min"], final_soc_min=r["final_soc_min"],
+                    soc_min=r["soc_min"], soc_max=r["soc_max"], soc_window_ok=r["soc_window_ok"],
+                    final_soc_ok=r["final_soc_ok"])
+
+    out = dict(machine=dict(platform=platform.platform(), processor=platform.machine(),
+                            backend=jax.default_backend(), devices=[str(d) for d in jax.devices()]),
+               cycles=args.cycles, s0_reference=s0,
+               grid=dict(settings=len(grid), strategy_evaluations=3 * len(grid), wall_s=grid_s,
+                         meeting_constraints=len(ok), best=dict(kp=best["kp"], psi=best["psi_kg_per_event"], s0=s0,
+                                                                **row(best))),
+               gradient=dict(start=dict(kp=1.0, psi=5e-4, s0=s0), s0=g.s0, kp=g.kp, psi=g.psi,
+                             gradient_evaluations=g.gradient_evaluations, exact_evaluations=g.exact_evaluations,
+                             strategy_evaluations=g.gradient_evaluations + g.exact_evaluations,
+                             restorations=g.restorations, wall_s=g.wall_s, compile_s=g.compile_s, **row(e),
+                             history=g.history),
+               fuel_gap_vs_grid_best_pct=gap)
+    write_json(args.out, out)
+    print("| method | setting | l/100km | corrected | events/min | final SOC min | SOC min | SOC max | "
+          "constraints met | strategy evaluations | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, r, setting, n, wall in (
+            ("grid 6 x 7", best, f"k_p {best['kp']:g}, psi {best['psi_kg_per_event']:g}, s0 {s0:.4f}",
+             3 * len(grid), grid_s),
+            ("gradient", e, f"k_p {g.kp:.3f}, psi {g.psi:.2e}, s0 {g.s0:.4f}",
+             g.gradient_evaluations + g.exact_evaluations, g.wall_s)):
+        print(f"| {name} | {setting} | {r['fuel_l_per_100km']:.3f} | {r['fuel_l_per_100km_corrected']:.3f} | "
+              f"{r['engine_events_per_min']:.2f} | {r['final_soc_min']:.3f} | {r['soc_min']:.3f} | "
+              f"{r['soc_max']:.3f} | {r['soc_window_ok'] and r['final_soc_ok']} | {n} | {wall:.1f} |")
+    print(f"gradient vs best grid setting: {gap:+.2f} % (corrected fuel); gradient compile {g.compile_s:.1f} s, "
+          f"restorations {g.restorations}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        h = g.history
+        fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+        steps = [x["step"] for x in h]
+        ax[0].plot(steps, [x["objective_l_per_100km"] for x in h], label="relaxed objective")
+        ax[0].axhline(best["fuel_l_per_100km_corrected"], color="k", ls="--", label="grid best (exact)")
+        ax[0].axhline(e["fuel_l_per_100km_corrected"], color="C3", ls=":", label="gradient result (exact)")
+        ax[0].set(xlabel="gradient step", ylabel="SOC-corrected fuel, l/100 km")
+        ax[0].legend(fontsize=8)
+        ax[1].plot(steps, [x["max_violation"] for x in h])
+        ax[1].axhline(0, color="k", lw=0.5)
+        ax[1].set(xlabel="gradient step", ylabel="max constraint g (<= 0: met)")
+        ax[2].plot(steps, [x["kp"] for x in h], label="k_p")
+        ax[2].plot(steps, [x["psi"] * 1e4 for x in h], label="psi, 1e-4 kg/event")
+        ax[2].plot(steps, [(x["s0"] - s0) * 100 for x in h], label="(s0 - s0_ref) x 100")
+        ax[2].set(xlabel="gradient step")
+        ax[2].legend(fontsize=8)
+        fig.suptitle("Gradient-based ECMS calibration on random100 (relaxed strategy, augmented Lagrangian)")
+        save_figure(fig, args.plot)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
