@@ -30,17 +30,64 @@ KPS = (0.3, 1, 2, 3, 4, 5)
 PSIS = (0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
 
 
+def heuristic_part(params, cycles, s0, log) -> dict:
+    """The rule-based strategy: the shipped thresholds against the gradient-calibrated ones (exact)."""
+    from hevjax._simulate import stack_controllers
+    from hevjax._study import SOC_CORRECTION_OFFSETS, _sweep_summaries
+
+    start = hevjax.Heuristic.from_config()
+    t0 = time.perf_counter()
+    base = _sweep_summaries(params, cycles, stack_controllers([start]), [{}], "heuristic", SOC_CORRECTION_OFFSETS,
+                            1200, None)[0]
+    base_s = time.perf_counter() - t0
+    g = hevjax.calibrate_heuristic_gradient(params, cycles, start=start, s0_reference=s0,
+                                            progress=lambda m: log("  " + m))
+    keys = ("fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_min",
+            "soc_min", "soc_max", "soc_window_ok", "final_soc_ok")
+    names = ("soc_low", "soc_high", "engine_min_power", "acceleration_max")
+    rows = [("shipped thresholds", {k: float(getattr(start, k)) for k in names}, base, 3, base_s),
+            ("gradient", g.parameters, g.exact, g.strategy_evaluations, g.wall_s)]
+    print("| heuristic | soc_low | soc_high | P_eng,min kW | a_max m/s2 | l/100km | corrected | events/min | "
+          "final SOC min | SOC min | SOC max | constraints met | strategy evaluations | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, p, r, n, wall in rows:
+        print(f"| {name} | {p['soc_low']:.4f} | {p['soc_high']:.4f} | {p['engine_min_power'] / 1e3:.3f} | "
+              f"{p['acceleration_max']:.3f} | {r['fuel_l_per_100km']:.3f} | {r['fuel_l_per_100km_corrected']:.3f} | "
+              f"{r['engine_events_per_min']:.2f} | {r['final_soc_min']:.3f} | {r['soc_min']:.3f} | "
+              f"{r['soc_max']:.3f} | {r['soc_window_ok'] and r['final_soc_ok']} | {n} | {wall:.1f} |")
+    gain = 100 * (g.exact["fuel_l_per_100km_corrected"] / base["fuel_l_per_100km_corrected"] - 1)
+    print(f"heuristic: gradient vs shipped thresholds {gain:+.2f} % (corrected fuel); restorations {g.restorations}, "
+          f"compile {g.compile_s:.1f} s")
+    return dict(start=dict(parameters={k: float(getattr(start, k)) for k in names}, **{k: base[k] for k in keys}),
+                gradient=dict(parameters=g.parameters, gradient_evaluations=g.gradient_evaluations,
+                              runs_per_gradient=g.runs_per_gradient, exact_evaluations=g.exact_evaluations,
+                              strategy_evaluations=g.strategy_evaluations, restorations=g.restorations,
+                              wall_s=g.wall_s, compile_s=g.compile_s, history=g.history,
+                              **{k: g.exact[k] for k in keys}),
+                change_pct=gain)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--plot", default=None, help="PNG of the gradient history")
     ap.add_argument("--cycles", default="random100")
+    ap.add_argument("--only", default="ecms,heuristic", help="comma list of ecms, heuristic")
     args = ap.parse_args()
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     params = hevjax.load_vehicle()
     cycles = hevjax.load_cycles(args.cycles)
     s0 = hevjax.default_ecms_factor(params)
     log(f"s0 (PMP on the reference cycles) {s0:.4f}")
+    parts = set(args.only.split(","))
+    out = dict(machine=dict(platform=platform.platform(), processor=platform.machine(),
+                            backend=jax.default_backend(), devices=[str(d) for d in jax.devices()]),
+               cycles=args.cycles, s0_reference=s0)
+    if "heuristic" in parts:
+        out["heuristic"] = heuristic_part(params, cycles, s0, log)
+    if "ecms" not in parts:
+        write_json(args.out, out)
+        return 0
 
     t0 = time.perf_counter()
     grid = hevjax.calibrate_ecms(params, cycles, KPS, PSIS, s0=s0)
@@ -61,15 +108,12 @@ def main() -> int:
                     soc_min=r["soc_min"], soc_max=r["soc_max"], soc_window_ok=r["soc_window_ok"],
                     final_soc_ok=r["final_soc_ok"])
 
-    out = dict(machine=dict(platform=platform.platform(), processor=platform.machine(),
-                            backend=jax.default_backend(), devices=[str(d) for d in jax.devices()]),
-               cycles=args.cycles, s0_reference=s0,
-               grid=dict(settings=len(grid), strategy_evaluations=3 * len(grid), wall_s=grid_s,
+    out.update(grid=dict(settings=len(grid), strategy_evaluations=3 * len(grid), wall_s=grid_s,
                          meeting_constraints=len(ok), best=dict(kp=best["kp"], psi=best["psi_kg_per_event"], s0=s0,
                                                                 **row(best))),
                gradient=dict(start=dict(kp=1.0, psi=5e-4, s0=s0), s0=g.s0, kp=g.kp, psi=g.psi,
                              gradient_evaluations=g.gradient_evaluations, exact_evaluations=g.exact_evaluations,
-                             strategy_evaluations=g.gradient_evaluations + g.exact_evaluations,
+                             strategy_evaluations=g.strategy_evaluations,
                              restorations=g.restorations, wall_s=g.wall_s, compile_s=g.compile_s, **row(e),
                              history=g.history),
                fuel_gap_vs_grid_best_pct=gap)

@@ -3,7 +3,14 @@
 The public API is re-exported here from private modules.
 """
 
-from ._calibrate import GradientCalibration, calibrate_ecms_gradient, relaxed_rollout, relaxed_step
+from ._calibrate import (
+    GradientCalibration,
+    calibrate_ecms_gradient,
+    calibrate_heuristic_gradient,
+    relaxed_heuristic_step,
+    relaxed_rollout,
+    relaxed_step,
+)
 from ._config import VehicleSpec, default_config_path, load_config, load_strategy_config
 from ._control import AbstractController, EngineConstraint, Heuristic, Thermal
 from ._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability

@@ -158,7 +158,7 @@ def _calibrate_gradient(args, log) -> int:
     out = dict(method="gradient", vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
                s0=r.s0, kp=r.kp, psi_kg_per_event=r.psi, gradient_evaluations=r.gradient_evaluations,
                exact_evaluations=r.exact_evaluations,
-               strategy_evaluations=r.gradient_evaluations + r.exact_evaluations, restorations=r.restorations,
+               strategy_evaluations=r.strategy_evaluations, restorations=r.restorations,
                wall_s=r.wall_s, compile_s=r.compile_s, history=r.history, exact=e)
     if args.json:
         write_json(args.json, out)
@@ -170,6 +170,43 @@ def _calibrate_gradient(args, log) -> int:
               f"{e['engine_events_per_min']:10.2f} {e['final_soc_min']:9.3f} {e['soc_min']:7.3f} {e['soc_max']:7.3f} "
               f"{'yes' if e['soc_window_ok'] else 'no':>6s} {'yes' if e['final_soc_ok'] else 'no':>10s} "
               f"{out['strategy_evaluations']:5d} {r.wall_s:6.1f}")
+    return 0
+
+
+def _calibrate_heuristic(args) -> int:
+    from ._calibrate import calibrate_heuristic_gradient
+    from ._control import Heuristic
+    from ._cycles import load_cycles
+    from ._io import write_json
+    from ._params import load_vehicle
+
+    log = _log(args)
+    params = load_vehicle(args.config)
+    cycles = load_cycles(args.cycles)
+    start = Heuristic.from_config(args.strategy_config)
+    log(f"hevjax calibrate heuristic: relaxed rule-based strategy on {len(cycles)} cycle(s), start soc_low "
+        f"{float(start.soc_low):g}, soc_high {float(start.soc_high):g}, engine_min_power "
+        f"{float(start.engine_min_power):g} W, acceleration_max {float(start.acceleration_max):g} m/s2; "
+        f"{args.outer_iterations} x {args.inner_steps} Adam steps")
+    r = calibrate_heuristic_gradient(params, cycles, start=start, s0_reference=args.s0,
+                                     outer_iterations=args.outer_iterations, inner_steps=args.inner_steps,
+                                     learning_rate=args.learning_rate, progress=lambda m: log("  " + m))
+    e = r.exact
+    out = dict(method="gradient", strategy="heuristic", vehicle=str(args.config or "scenic (shipped)"),
+               cycles=len(cycles), parameters=r.parameters, gradient_evaluations=r.gradient_evaluations,
+               runs_per_gradient=r.runs_per_gradient, exact_evaluations=r.exact_evaluations,
+               strategy_evaluations=r.strategy_evaluations, restorations=r.restorations, wall_s=r.wall_s,
+               compile_s=r.compile_s, history=r.history, exact=e)
+    if args.json:
+        write_json(args.json, out)
+    if args.json != "-":
+        p = r.parameters
+        print(f"{'soc_low':>7s} {'soc_high':>8s} {'P_min kW':>8s} {'a_max':>5s} {'l/100km':>8s} {'corrected':>9s} "
+              f"{'events/min':>10s} {'window':>6s} {'final>=0.4':>10s} {'evals':>5s} {'wall s':>6s}")
+        print(f"{p['soc_low']:7.4f} {p['soc_high']:8.4f} {p['engine_min_power'] / 1e3:8.3f} "
+              f"{p['acceleration_max']:5.2f} {e['fuel_l_per_100km']:8.3f} {e['fuel_l_per_100km_corrected']:9.3f} "
+              f"{e['engine_events_per_min']:10.2f} {'yes' if e['soc_window_ok'] else 'no':>6s} "
+              f"{'yes' if e['final_soc_ok'] else 'no':>10s} {r.strategy_evaluations:5d} {r.wall_s:6.1f}")
     return 0
 
 
@@ -408,6 +445,18 @@ def build_parser() -> argparse.ArgumentParser:
     ce.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
     ce.add_argument("--quiet", action="store_true")
     ce.set_defaults(func=_calibrate)
+    ch = csub_.add_parser("heuristic", help="the rule-based strategy's thresholds by gradient (optax, relaxed)")
+    ch.add_argument("--cycles", default="random100", help="cycles (default: random100)")
+    ch.add_argument("--config", default=None, help="vehicle YAML")
+    ch.add_argument("--strategy-config", default=None, help="strategy YAML: the starting thresholds")
+    ch.add_argument("--s0", type=float, default=None,
+                    help="PMP-equivalent factor pricing stored charge (default: from PMP, reference cycles)")
+    ch.add_argument("--outer-iterations", type=int, default=5, help="augmented-Lagrangian updates")
+    ch.add_argument("--inner-steps", type=int, default=8, help="Adam steps per update")
+    ch.add_argument("--learning-rate", type=float, default=0.25, help="Adam step (scaled coordinates)")
+    ch.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
+    ch.add_argument("--quiet", action="store_true")
+    ch.set_defaults(func=_calibrate_heuristic)
     cs = csub_.add_parser("sdp", help="an alpha x beta grid of SDP maps, solved and swept on the cycles")
     cs.add_argument("--alpha", default="10", help="comma list of alpha (kg)")
     cs.add_argument("--beta", default="0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3", help="comma list of beta (kg per event)")

@@ -105,3 +105,68 @@ def test_cli_calibrate_gradient(tmp_path, capsys):
     rc = main(["calibrate", "ecms", "--method", "gradient", "--kp", "1,2", "--cycles", "nedc", "--quiet"])
     assert rc == 2
     assert "--method gradient takes one starting --kp" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def heuristic_rollout(params, short):
+    from hevjax._calibrate import HeuristicRelaxation
+
+    _, b = short
+    rel = HeuristicRelaxation(base=hevjax.Heuristic.from_config())
+    return jax.jit(lambda z, tau: rel.rollout(params, z, b.speed[0], b.slope[0], b.n_steps[0], params.soc_initial,
+                                              tau))
+
+
+@settings(max_examples=5)
+@given(low=st.floats(0.40, 0.49), gap=st.floats(0.02, 0.15), p_min=st.floats(2e3, 2e4), a_max=st.floats(1.0, 3.0))
+def test_relaxed_heuristic_tends_to_the_exact_strategy(params, short, heuristic_rollout, low, gap, p_min, a_max):
+    # thresholds off the initial SOC 0.50: on a threshold exactly the exact rule (<=) and a sigmoid (1/2) differ
+    from hevjax._calibrate import HEURISTIC_SCALES, heuristic_from_vector
+
+    _, b = short
+    z = jnp.asarray([low, low + gap, p_min, a_max]) / jnp.asarray(HEURISTIC_SCALES)
+    exact = hevjax.simulate(params, heuristic_from_vector(z, hevjax.Heuristic.from_config()), b).summary
+    t = heuristic_rollout(z, 1e-9)
+    assert float(t.fuel) == pytest.approx(float(exact.fuel[0]), rel=1e-6)
+    assert float(t.soc_final) == pytest.approx(float(exact.soc_final[0]), abs=1e-7)
+    assert float(t.engine_events) == pytest.approx(int(exact.engine_events[0]), abs=1e-3)
+
+
+def test_relaxed_heuristic_gradient_is_finite_and_matches_differences(params, heuristic_rollout):
+    from hevjax._calibrate import HEURISTIC_SCALES
+
+    def objective(z):
+        t = heuristic_rollout(z, 1.0)
+        return t.fuel - 0.1 * t.soc_final
+
+    z = jnp.asarray([0.45, 0.55, 1e4, 2.0]) / jnp.asarray(HEURISTIC_SCALES)
+    grad = jax.grad(objective)(z)
+    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
+    for i in range(4):  # small steps: the relaxed objective still has kinks (min, max, clip) at larger ones
+        e = jnp.zeros(4).at[i].set(0.01)
+        fd = (objective(z + e) - objective(z - e)) / 0.02
+        assert float(grad[i]) == pytest.approx(float(fd), rel=0.05, abs=1e-7)
+
+
+def test_heuristic_gradient_calibration_is_judged_by_the_exact_strategy(params, short):
+    cycle, _ = short
+    r = hevjax.calibrate_heuristic_gradient(params, [cycle], s0_reference=S0, outer_iterations=1, inner_steps=2,
+                                            max_restorations=0)
+    assert r.gradient_evaluations == 2 and r.runs_per_gradient == 3 and r.exact_evaluations == 3
+    assert r.strategy_evaluations == 9
+    p = r.parameters
+    assert 0.30 <= p["soc_low"] <= p["soc_high"] - 0.01 + 1e-12 and p["soc_high"] <= 0.70
+    exact = hevjax.run_strategy(params, r.controller, [cycle])
+    assert exact["fuel_l_per_100km_corrected"] == pytest.approx(r.exact["fuel_l_per_100km_corrected"], rel=1e-9)
+
+
+def test_cli_calibrate_heuristic(tmp_path, capsys):
+    out = tmp_path / "h.json"
+    rc = main(["calibrate", "heuristic", "--cycles", "nedc", "--s0", "2.9731", "--outer-iterations", "1",
+               "--inner-steps", "1", "--json", str(out), "--quiet"])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert data["strategy"] == "heuristic" and set(data["parameters"]) == {
+        "soc_low", "soc_high", "engine_min_power", "acceleration_max"}
+    assert data["strategy_evaluations"] == 3 * data["gradient_evaluations"] + data["exact_evaluations"]
+    assert "P_min kW" in capsys.readouterr().out
