@@ -29,8 +29,10 @@ SOC correction and constraint checks as the grid sweep); if it misses a constrai
 the margins are widened and the optimisation continues (``restorations``).
 
 A strategy evaluation is one run of one setting over the whole cycle set from one
-initial SOC: a relaxed value-and-gradient (``gradient_evaluations``) or an exact
-simulation (``exact_evaluations``; three per judged setting, for the SOC correction).
+initial SOC: a relaxed run inside a value-and-gradient (``gradient_evaluations`` times
+``runs_per_gradient``: one for ECMS, three for the heuristic, whose objective is the
+three-run regression-corrected fuel) or an exact simulation (``exact_evaluations``;
+three per judged setting, for the SOC correction).
 """
 
 from __future__ import annotations
