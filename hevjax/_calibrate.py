@@ -90,9 +90,10 @@ def relaxed_step(params, controller: ECMS, soc, p_on, demand, temperature):
     return jnp.sum(w * r.fuel), jnp.sum(w * r.soc), jnp.sum(w * on), event
 
 
-def relaxed_rollout(params, controller: ECMS, speed, slope, n_steps, soc0, temperature) -> RelaxedTotals:
-    """A relaxed ECMS run over one (padded) cycle: ``lax.scan`` over time, the body rematerialised
-    in the backward pass (memory of one carry per step)."""
+def _relaxed_scan(params, relaxed_step_fn, soft0, speed, slope, n_steps, soc0) -> RelaxedTotals:
+    """A relaxed run over one (padded) cycle: ``lax.scan`` over time, the body rematerialised in the
+    backward pass (memory of one carry per step). ``relaxed_step_fn(soc, soft, demand) -> (fuel, next
+    SOC, next soft state, expected event)``; ``soft0``: the strategy's soft state (a pytree) at the start."""
     demand = cycle_demand(params, speed, slope)
     valid = jnp.arange(speed.shape[0] - 1) < n_steps
     soc0 = jnp.asarray(soc0, params.soc_initial.dtype)
@@ -100,16 +101,26 @@ def relaxed_rollout(params, controller: ECMS, speed, slope, n_steps, soc0, tempe
 
     @jax.checkpoint
     def body(carry, x):
-        soc, p_on, fuel, lo, hi, events = carry
+        soc, soft, fuel, lo, hi, events = carry
         d, ok = x
-        f, soc_next, p_next, event = relaxed_step(params, controller, soc, p_on, d, temperature)
-        soc_next, p_next = jnp.where(ok, soc_next, soc), jnp.where(ok, p_next, p_on)
-        return (soc_next, p_next, fuel + jnp.where(ok, f, 0.0), jnp.minimum(lo, soc_next), jnp.maximum(hi, soc_next),
+        f, soc_next, soft_next, event = relaxed_step_fn(soc, soft, d)
+        soc_next = jnp.where(ok, soc_next, soc)
+        soft_next = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), soft_next, soft)
+        return (soc_next, soft_next, fuel + jnp.where(ok, f, 0.0), jnp.minimum(lo, soc_next), jnp.maximum(hi, soc_next),
                 events + jnp.where(ok, event, 0.0)), None
 
-    (soc, _, fuel, lo, hi, events), _ = jax.lax.scan(body, (soc0, zero, zero, soc0, soc0, zero), (demand, valid))
+    (soc, _, fuel, lo, hi, events), _ = jax.lax.scan(body, (soc0, soft0, zero, soc0, soc0, zero), (demand, valid))
     distance = jnp.sum(jnp.where(valid, mean_speed(params, demand) * params.time_step, 0.0))
     return RelaxedTotals(fuel=fuel, distance=distance, soc_final=soc, soc_min=lo, soc_max=hi, engine_events=events)
+
+
+def relaxed_rollout(params, controller: ECMS, speed, slope, n_steps, soc0, temperature) -> RelaxedTotals:
+    """A relaxed ECMS run over one (padded) cycle (soft state: the engine-on probability, 0 at the start)."""
+    def step_fn(soc, p_on, d):
+        f, soc_next, p_next, event = relaxed_step(params, controller, soc, p_on, d, temperature)
+        return f, soc_next, p_next, event
+
+    return _relaxed_scan(params, step_fn, jnp.zeros((), params.soc_initial.dtype), speed, slope, n_steps, soc0)
 
 
 def ecms_from_vector(z, s0_start, n_torques: int = 41) -> ECMS:
@@ -176,19 +187,10 @@ def relaxed_heuristic_step(params, h, soc, charging, p_on, optimal_line, demand,
 
     Returns ``(fuel kg, next SOC, next charge-mode probability, next engine-on probability,
     expected event)``; as ``tau -> 0`` the exact strategy's step."""
-    from ._interp import interp1d
-    from ._powertrain import Control, engine_max_torque, engine_torque_for_demand, wheel_demand
+    from ._powertrain import Control
 
     w_soc, w_power, w_acc, w_torque = (tau * w for w in HEURISTIC_WIDTHS)
-    t = params.transmission
-    wheel_torque, wheel_speed = wheel_demand(params, demand)
-    power = wheel_torque * wheel_speed
-    engaged = (demand.gear > 0) & (wheel_speed > 0)
-    gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
-    speed = jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
-    t_max = engine_max_torque(params, speed)
-    t_opt = jnp.minimum(interp1d(speed, params.engine.speed, optimal_line), t_max)
-    t_dem = engine_torque_for_demand(params, demand)
+    power, engaged, t_max, t_opt, t_dem = h.rule_inputs(params, demand, optimal_line)
     set_ = jax.nn.sigmoid((h.soc_low - soc) / w_soc)
     reset = jax.nn.sigmoid((soc - h.soc_high) / w_soc)
     c = set_ + (1 - set_) * (1 - reset) * charging          # exact: set wins, then reset, else keep
@@ -237,27 +239,14 @@ class HeuristicRelaxation(Relaxation):
     def rollout(self, params, z, speed, slope, n_steps, soc0, tau):
         h = self.controller(z)
         _, optimal_line = h.init(params)
-        demand = cycle_demand(params, speed, slope)
-        valid = jnp.arange(speed.shape[0] - 1) < n_steps
-        soc0 = jnp.asarray(soc0, params.soc_initial.dtype)
-        zero = jnp.zeros_like(soc0)
 
-        @jax.checkpoint
-        def body(carry, x):
-            soc, charging, p_on, fuel, lo, hi, events = carry
-            d, ok = x
-            f, soc_next, c_next, p_next, event = relaxed_heuristic_step(params, h, soc, charging, p_on,
+        def step_fn(soc, soft, d):  # soft state: (charge-mode probability, engine-on probability)
+            f, soc_next, c_next, p_next, event = relaxed_heuristic_step(params, h, soc, soft[0], soft[1],
                                                                         optimal_line, d, tau)
-            keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
-            soc_next, c_next, p_next = keep(soc_next, soc), keep(c_next, charging), keep(p_next, p_on)
-            return (soc_next, c_next, p_next, fuel + keep(f, 0.0), jnp.minimum(lo, soc_next),
-                    jnp.maximum(hi, soc_next), events + keep(event, 0.0)), None
+            return f, soc_next, (c_next, p_next), event
 
-        init = (soc0, zero, zero, zero, soc0, soc0, zero)
-        (soc, _, _, fuel, lo, hi, events), _ = jax.lax.scan(body, init, (demand, valid))
-        distance = jnp.sum(jnp.where(valid, mean_speed(params, demand) * params.time_step, 0.0))
-        return RelaxedTotals(fuel=fuel, distance=distance, soc_final=soc, soc_min=lo, soc_max=hi,
-                             engine_events=events)
+        zero = jnp.zeros((), params.soc_initial.dtype)
+        return _relaxed_scan(params, step_fn, (zero, zero), speed, slope, n_steps, soc0)
 
 
 @eqx.filter_jit

@@ -232,9 +232,10 @@ class Heuristic(AbstractController):
         speeds = params.engine.speed
         return jnp.zeros((), bool), jax.vmap(lambda w: engine_optimal_torque(params, w, 256))(speeds)
 
-    def target(self, params, state, controller_state, demand):
-        """The rule's engine state and torque, and the next controller state."""
-        charging, optimal_line = controller_state
+    @staticmethod
+    def rule_inputs(params, demand, optimal_line):
+        """What the rule reads at a step: ``(P_pwt W, engaged, T_max, T_opt, T_dem)`` (torques N m at the
+        step's engine speed, idle speed at least; ``T_dem``: the engine alone meeting the demand)."""
         t = params.transmission
         wheel_torque, wheel_speed = wheel_demand(params, demand)
         power = wheel_torque * wheel_speed
@@ -243,7 +244,12 @@ class Heuristic(AbstractController):
         speed = jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
         t_max = engine_max_torque(params, speed)
         t_opt = jnp.minimum(interp1d(speed, params.engine.speed, optimal_line), t_max)
-        t_dem = engine_torque_for_demand(params, demand)
+        return power, engaged, t_max, t_opt, engine_torque_for_demand(params, demand)
+
+    def target(self, params, state, controller_state, demand):
+        """The rule's engine state and torque, and the next controller state."""
+        charging, optimal_line = controller_state
+        power, engaged, t_max, t_opt, t_dem = self.rule_inputs(params, demand, optimal_line)
         charging = jnp.where(state.soc <= self.soc_low, True, jnp.where(state.soc >= self.soc_high, False, charging))
         on_electric = power > self.engine_min_power
         torque_electric = jnp.minimum(t_dem, t_max)
