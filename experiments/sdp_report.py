@@ -23,9 +23,9 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
+from hevjax._reproduce import sweep_panels  # noqa: E402
 from hevjax._study import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
 
 ALPHAS = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0)
@@ -101,23 +101,7 @@ def main():
     fig_dir = os.path.join(args.out, "figures")
 
     def panel(rows, key, xlabel, title, name, logx=False):
-        fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
-        x = [r[key] for r in rows]
-        ax[0].plot(x, [r["fuel_l_per_100km_corrected"] for r in rows], "o-")
-        ax[0].set(xlabel=xlabel, ylabel="fuel, l/100 km (SOC-corrected)")
-        ax[1].plot(x, [r["engine_events_per_min"] for r in rows], "o-")
-        ax[1].set(xlabel=xlabel, ylabel="engine events per minute")
-        ax[2].plot(x, [100 * r["final_soc_mean"] for r in rows], "o-", label="mean")
-        ax[2].plot(x, [100 * r["final_soc_min"] for r in rows], "s--", label="min")
-        ax[2].set(xlabel=xlabel, ylabel="final SOC, %")
-        ax[2].legend()
-        for a in ax:
-            a.grid(alpha=0.3)
-            if logx:
-                a.set_xscale("symlog", linthresh=5e-5)
-        fig.suptitle(title)
-        fig.tight_layout()
-        hevjax._io.save_figure(fig, os.path.join(fig_dir, name))
+        sweep_panels(rows, key, xlabel, title, os.path.join(fig_dir, name), logx=logx)
 
     panel(alpha_rows, "alpha", "alpha, kg", f"SDP on random100, beta = {ALPHA_BETA:g} (thesis Fig. 3.3)", "sdp_alpha.png")
     panel(beta_rows, "beta", "beta, kg per event", f"SDP on random100, alpha = {BETA_ALPHA:g} (thesis Fig. 3.8)",

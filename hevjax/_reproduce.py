@@ -60,6 +60,33 @@ MAIN_COLUMNS = [("strategy", "strategy"), ("fuel l/100km (SOC-corrected)", "fuel
                 ("final SOC %", "final_soc_pct"), ("gain vs thermal %", "gain_vs_thermal_pct")]
 
 
+def sweep_panels(rows, xkey, xlabel, title, path, logx=False) -> None:
+    """A sweep's three panels (thesis Figs. 3.3, 3.8, 3.13): SOC-corrected fuel, engine events per
+    minute and final SOC (mean, min) against ``row[xkey]``; PNG to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
+    x = [r[xkey] for r in rows]
+    ax[0].plot(x, [r["fuel_l_per_100km_corrected"] for r in rows], "o-")
+    ax[0].set(xlabel=xlabel, ylabel="fuel, l/100 km (SOC-corrected)")
+    ax[1].plot(x, [r["engine_events_per_min"] for r in rows], "o-")
+    ax[1].set(xlabel=xlabel, ylabel="engine events per minute")
+    ax[2].plot(x, [100 * r["final_soc_mean"] for r in rows], "o-", label="mean")
+    ax[2].plot(x, [100 * r["final_soc_min"] for r in rows], "s--", label="min")
+    ax[2].set(xlabel=xlabel, ylabel="final SOC, %")
+    ax[2].legend()
+    for a in ax:
+        a.grid(alpha=0.3)
+        if logx:
+            a.set_xscale("symlog", linthresh=5e-5)
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def reproduce(out_dir, *, progress=print) -> dict:
     """Run the study; returns the tables (also written under ``out_dir``)."""
     import matplotlib
@@ -267,24 +294,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
     log("figures ...")
 
     def three(rows, xkey, xlabel, title, name, logx=False):
-        fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
-        x = [r[xkey] for r in rows]
-        ax[0].plot(x, [r["fuel_l_per_100km_corrected"] for r in rows], "o-")
-        ax[0].set(xlabel=xlabel, ylabel="fuel, l/100 km (SOC-corrected)")
-        ax[1].plot(x, [r["engine_events_per_min"] for r in rows], "o-")
-        ax[1].set(xlabel=xlabel, ylabel="engine events per minute")
-        ax[2].plot(x, [100 * r["final_soc_mean"] for r in rows], "o-", label="mean")
-        ax[2].plot(x, [100 * r["final_soc_min"] for r in rows], "s--", label="min")
-        ax[2].set(xlabel=xlabel, ylabel="final SOC, %")
-        ax[2].legend()
-        for a in ax:
-            a.grid(alpha=0.3)
-            if logx:
-                a.set_xscale("symlog", linthresh=5e-5)
-        fig.suptitle(title)
-        fig.tight_layout()
-        save_figure(fig, os.path.join(fig_dir, name))
-        plt.close(fig)
+        sweep_panels(rows, xkey, xlabel, title, os.path.join(fig_dir, name), logx=logx)
 
     three(alpha_rows, "alpha", "alpha, kg", f"SDP, beta = {SDP_ALPHA_BETA:g} (Fig. 3.3)", "fig_3_3.png")
     three(beta_rows, "beta", "beta, kg per event", f"SDP, alpha = {alpha:g} (Fig. 3.8)", "fig_3_8.png", logx=True)
