@@ -162,8 +162,8 @@ def heuristic_cycle(model, h, speed, soc0=0.5, line=None):
         on = (on or full) and engaged and power >= 0
         tq = tmax if full else tq
         tq = min(tq, tmax) if on else 0.0
-        cand_on = np.concatenate([[on, False], np.ones(n, bool)])
-        cand_t = np.concatenate([[tq, 0.0], np.linspace(0.0, 1.0, n) * tmax])
+        cand_on = np.concatenate([[on, False], np.ones(n + 1, bool)])  # + the exact-demand candidate
+        cand_t = np.concatenate([[tq, 0.0], np.linspace(0.0, 1.0, n) * tmax, [min(t_dem, tmax)]])
         f, p, s, feas, _ = model.step(soc, cand_on, cand_t, torque[k], wheel_speed[k], g)
         admissible = feas & (p <= p_dis) & (p >= -p_ch)
         dist = np.abs(cand_t - tq) + 1e4 * (cand_on != on)
@@ -207,8 +207,11 @@ def dp_cycle(model, speed, n_soc=401, n_torques=41, tol=0.005, soc_target=0.5):
         g = gears[k]
         gi = min(max(g, 1), model.ig.size) - 1
         w = max(wheel_speed[k] * model.ig[gi] * model.idiff, model.idle)
-        on = np.concatenate([[False], np.ones(n_torques, bool)])
-        t = np.concatenate([[0.0], np.linspace(0.0, 1.0, n_torques) * model.engine_tmax(w)])
+        tmax = model.engine_tmax(w)
+        t_dem = torque[k] / (model.ig[gi] * model.idiff * model.eg[gi] * model.ediff) \
+            if (g > 0 and torque[k] > 0) else 0.0
+        on = np.concatenate([[False], np.ones(n_torques + 1, bool)])  # + the exact-demand candidate
+        t = np.concatenate([[0.0], np.linspace(0.0, 1.0, n_torques) * tmax, [min(t_dem, tmax)]])
         fuel, _, soc_next, feasible, _ = model.step(grid[:, None], on[None, :], t[None, :], torque[k],
                                                     wheel_speed[k], g)
         fuel = np.broadcast_to(fuel, soc_next.shape)

@@ -45,6 +45,7 @@ from ._generate import (
     compare_to_reference,
     generate_cycles,
     generate_random100,
+    random100_criteria,
     ks_distance,
     plausible,
     reference_driver_model,

@@ -48,7 +48,8 @@ import optax
 
 from ._control import admissible, demand_impossible
 from ._optimal import ECMS, default_ecms_factor
-from ._powertrain import PowertrainState, cycle_demand, engine_candidates, evaluate_candidates, mean_speed
+from ._powertrain import (PowertrainState, candidate_count, cycle_demand, engine_candidates, evaluate_candidates,
+                          full_torque_candidates, mean_speed)
 from ._sharding import sharding_mesh
 from ._simulate import length_buckets
 
@@ -77,11 +78,11 @@ def relaxed_step(params, controller: ECMS, soc, p_on, demand, temperature):
     n = controller.n_torques
     controls = engine_candidates(params, demand, n)
     r = evaluate_candidates(params, PowertrainState(soc=soc, engine_on=jnp.zeros((), bool)), controls, demand)
-    full = jnp.arange(n + 1) == n
+    full = full_torque_candidates(n)
     ok = admissible(r.status, full, demand_impossible(params, demand, n))
-    ok = jnp.where(ok.any(), ok, jnp.arange(n + 1) == 0)
+    ok = jnp.where(ok.any(), ok, jnp.arange(candidate_count(n)) == 0)
     # ties (e.g. engine off or on at zero torque while braking, psi = 0) go to the lower index, as argmin's
-    h = controller.equivalent_fuel(params, soc, p_on, r, controls) + TIE_BREAK * jnp.arange(n + 1)
+    h = controller.equivalent_fuel(params, soc, p_on, r, controls) + TIE_BREAK * jnp.arange(candidate_count(n))
     h_min = jax.lax.stop_gradient(jnp.min(jnp.where(ok, h, jnp.inf)))
     logits = jnp.where(ok, -(jnp.where(ok, h, h_min) - h_min) / temperature, -jnp.inf)
     w = jax.nn.softmax(logits)

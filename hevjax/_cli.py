@@ -322,7 +322,7 @@ def _cycles_show(args) -> int:
 
 
 def _cycles_generate(args) -> int:
-    from ._generate import generate_cycles, reference_driver_model, write_cycle_set
+    from ._generate import generate_cycles, random100_criteria, reference_driver_model, write_cycle_set
     from ._io import write_json
     from ._markov import load_driver_model
 
@@ -332,7 +332,7 @@ def _cycles_generate(args) -> int:
     model = load_driver_model(args.model) if args.model else reference_driver_model()
     mix = {args.kind: args.n} if args.kind != "all" else None
     log(f"hevjax cycles generate: {args.n} cycles, seed {args.seed}, kinds {args.kind}")
-    cycles, kinds = generate_cycles(model, args.n, seed=args.seed, mix=mix,
+    cycles, kinds = generate_cycles(model, args.n, seed=args.seed, mix=mix, criteria=random100_criteria(),
                                     progress=lambda r, got, total: log(f"  round {r}: {got}/{total} cycles"))
     write_cycle_set(args.out, cycles, kinds, seed=args.seed)
     log(f"hevjax cycles generate: wrote {len(cycles)} cycles and index.csv to {args.out}")

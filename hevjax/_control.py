@@ -39,6 +39,7 @@ from ._powertrain import (
     engine_optimal_torque,
     engine_torque_for_demand,
     evaluate_candidates,
+    full_torque_candidates,
     step,
     wheel_demand,
 )
@@ -76,7 +77,7 @@ class EngineConstraint(eqx.Module):
 def demand_impossible(params, demand, n_torques):
     """True when even the full engine and motor torque cannot meet the step's wheel demand."""
     controls = engine_candidates(params, demand, n_torques)
-    full = Control(engine_on=controls.engine_on[-1], engine_torque=controls.engine_torque[-1])
+    full = Control(engine_on=controls.engine_on[n_torques], engine_torque=controls.engine_torque[n_torques])
     state = PowertrainState(soc=params.soc_target, engine_on=jnp.ones((), bool))
     return (step(params, state, full, demand).status & _UNMET) != 0
 
@@ -93,11 +94,14 @@ def constrained_minimum(params, state, demand, n_torques, score, constraint: Eng
     admissible ones (the rule gives way); engine off when none is admissible."""
     controls = engine_candidates(params, demand, n_torques)
     r = evaluate_candidates(params, state, controls, demand)
-    full = jnp.arange(n_torques + 1) == n_torques
+    full = full_torque_candidates(n_torques)
     ok = admissible(r.status, full, demand_impossible(params, demand, n_torques))
     allowed = ok & constraint.allows(controls.engine_on, controls.engine_torque)
     use = jnp.where(allowed.any(), allowed, ok)
-    i = jnp.where(use.any(), jnp.argmin(jnp.where(use, score(r, controls), jnp.inf)), 0)
+    s = score(r, controls)
+    scored = use & (s < jnp.inf)  # an infinite score excludes a candidate while others remain
+    use = jnp.where(scored.any(), scored, use)
+    i = jnp.where(use.any(), jnp.argmin(jnp.where(use, s, jnp.inf)), 0)
     return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
 
 
@@ -112,7 +116,7 @@ def enforce(params, state, demand, control: Control, constraint: EngineConstrain
     target = Control(engine_on=on, engine_torque=torque)
     controls = engine_candidates(params, demand, n_torques)
     impossible = demand_impossible(params, demand, n_torques)
-    target_ok = admissible(step(params, state, target, demand).status, on & (torque >= controls.engine_torque[-1]),
+    target_ok = admissible(step(params, state, target, demand).status, on & (torque >= controls.engine_torque[n_torques]),
                            impossible)
 
     def distance(r, c):
@@ -138,7 +142,7 @@ def feasible_control(params, state, demand, wanted: Control, constraint: EngineC
     controls = engine_candidates(params, demand, n_torques)
     impossible = demand_impossible(params, demand, n_torques)
     target_ok = admissible(step(params, state, target, demand).status,
-                           on & (torque >= controls.engine_torque[-1]), impossible)
+                           on & (torque >= controls.engine_torque[n_torques]), impossible)
 
     def distance(r, c):
         return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)

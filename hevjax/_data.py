@@ -217,13 +217,28 @@ def read_motor_map(path) -> dict[str, np.ndarray]:
 
 
 def read_battery_table(path) -> dict[str, np.ndarray]:
-    """Battery module table from
-    ``soc,voc_V_per_module,r_discharge_ohm_per_module,r_charge_ohm_per_module``.
+    """Battery module table, in one of two layouts.
+
+    * internal resistance (ADVISOR ``rint``):
+      ``soc,voc_V_per_module,r_discharge_ohm_per_module,r_charge_ohm_per_module``;
+    * ADVISOR RC model (``*_rc_*``): ``soc,voc_V_per_module,Re_ohm_per_module,Rc_ohm_per_module,
+      Rt_ohm_per_module``. The resistance used for both charge and discharge is the model's
+      instantaneous resistance ``Rt + Re Rc / (Re + Rc)`` (both capacitors hold their voltage
+      over a step: Re and Rc in parallel, in series with Rt; see docs/validation.md).
 
     Returns ``soc`` [-], ``voc_v`` [V per module], ``r_discharge_ohm`` and
     ``r_charge_ohm`` [ohm per module].
     """
-    cols = ("soc", "voc_V_per_module", "r_discharge_ohm_per_module", "r_charge_ohm_per_module")
+    path = pathlib.Path(path)
+    rc = ("Re_ohm_per_module", "Rc_ohm_per_module", "Rt_ohm_per_module")
+    rint = ("r_discharge_ohm_per_module", "r_charge_ohm_per_module")
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            header = [h.strip() for h in next(csv.reader(fh), [])]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read map file ({exc})") from exc
+    is_rc = all(c in header for c in rc) and not any(c in header for c in rint)
+    cols = ("soc", "voc_V_per_module") + (rc if is_rc else rint)
     d = _read_columns(path, cols)
     soc = d["soc"]
     _require(path, "soc", soc, (soc >= 0) & (soc <= 1), "in [0, 1]")
@@ -239,9 +254,9 @@ def read_battery_table(path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: column soc: {soc.size} row(s); must have at least 2 rows")
     for c in cols[1:]:
         _require(path, c, d[c], d[c] > 0, "> 0")
-    return {
-        "soc": soc,
-        "voc_v": d["voc_V_per_module"],
-        "r_discharge_ohm": d["r_discharge_ohm_per_module"],
-        "r_charge_ohm": d["r_charge_ohm_per_module"],
-    }
+    if is_rc:
+        re_, rc_, rt = (d[c] for c in rc)
+        r_discharge = r_charge = rt + re_ * rc_ / (re_ + rc_)
+    else:
+        r_discharge, r_charge = d[rint[0]], d[rint[1]]
+    return {"soc": soc, "voc_v": d["voc_V_per_module"], "r_discharge_ohm": r_discharge, "r_charge_ohm": r_charge}

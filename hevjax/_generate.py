@@ -19,8 +19,12 @@ Plausibility (:func:`plausible`): a generated trace is kept only if it ends
 (key-off) within ``max_steps``, lasts ``min_duration_s``..``max_steps`` s, covers
 at least ``min_distance_km``, stands still for between ``min_stop_share`` and
 ``max_stop_share`` of its time, never stands still for longer than
-``max_stop_s`` at a time, and has a mean moving speed of at least
-``min_moving_speed_kmh``.
+``max_stop_s`` at a time, has a mean moving speed of at least
+``min_moving_speed_kmh``, and is no longer, in duration (``max_duration_s``) or in
+distance (``max_distance_km``), than allowed. :func:`generate_random100` sets the
+last two to the longest reference cycle's duration and distance (the thesis's
+"further automatic selection", section 1.3), so that no generated cycle is longer
+than any cycle of the database its driver model was fitted on.
 
 Kinds (:func:`classify`), all from the same chain: ``urban`` when the top speed
 is at most 60 km/h, ``suburban`` up to 100 km/h, ``mixed`` above (a mixed cycle
@@ -50,7 +54,9 @@ MIN_BAND_ACCELERATION = 0.01  # m/s^2: |a| in the 0-5 km/h band, so the speed vi
 URBAN_MAX_KMH = 60.0
 SUBURBAN_MAX_KMH = 100.0
 RANDOM100_SEED = 0
-RANDOM100_MIX = {"urban": 40, "suburban": 25, "mixed": 35}
+# the reference database's own kinds (2 urban, 6 suburban, 9 mixed of 17 cycles), scaled to 100 by
+# largest remainder; checked by tests/test_cycles.py
+RANDOM100_MIX = {"urban": 12, "suburban": 35, "mixed": 53}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +69,14 @@ class Plausibility:
     max_stop_share: float = 0.40
     max_stop_s: float = 180.0
     min_moving_speed_kmh: float = 10.0
+    max_duration_s: float = math.inf
+    max_distance_km: float = math.inf
+
+    @classmethod
+    def within_reference(cls, reference: "list[Cycle]", **kwargs) -> "Plausibility":
+        """The default criteria, capped at the longest ``reference`` cycle's duration and distance."""
+        return cls(max_duration_s=max(c.duration for c in reference),
+                   max_distance_km=max(c.distance for c in reference) / 1e3, **kwargs)
 
 
 def _trace(model: DriverModel, key, max_steps: int):
@@ -130,6 +144,8 @@ def _quantize(speed_ms):
 def plausible(cycle: Cycle, criteria: Plausibility = Plausibility()) -> bool:
     v = cycle.speed
     if cycle.duration < criteria.min_duration_s or cycle.distance < criteria.min_distance_km * 1e3:
+        return False
+    if cycle.duration > criteria.max_duration_s or cycle.distance > criteria.max_distance_km * 1e3:
         return False
     stop = v == 0
     share = stop.mean()
@@ -210,13 +226,21 @@ def reference_driver_model() -> DriverModel:
     return fit_driver_model(reference_cycles())
 
 
+def random100_criteria() -> Plausibility:
+    """The plausibility criteria of the default benchmark set: the defaults, capped at the
+    longest reference cycle (duration and distance)."""
+    return Plausibility.within_reference(reference_cycles())
+
+
 def generate_random100(model: DriverModel | None = None, progress=None):
     """Regenerate the default benchmark set from its seed; returns ``(cycles, kinds)``.
 
     Identical, bit for bit, to the shipped set that ``load_cycles("random100")`` reads.
+    Criteria: :func:`random100_criteria`.
     """
     model = reference_driver_model() if model is None else model
-    return generate_cycles(model, seed=RANDOM100_SEED, mix=RANDOM100_MIX, prefix="random100", progress=progress)
+    return generate_cycles(model, seed=RANDOM100_SEED, mix=RANDOM100_MIX, prefix="random100",
+                           criteria=random100_criteria(), progress=progress)
 
 
 def write_cycle_set(out_dir: "str | os.PathLike", cycles, kinds, *, seed: int) -> None:

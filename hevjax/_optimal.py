@@ -36,6 +36,7 @@ from ._powertrain import (
     Control,
     PowertrainState,
     Status,
+    candidate_count,
     engine_candidates,
     open_circuit_voltage,
     soc_derivative_current,
@@ -55,20 +56,43 @@ def _minimise(params, state, demand, n_torques, score, constraint=None) -> Contr
     return constrained_minimum(params, state, demand, n_torques, score, constraint)
 
 
+PMP_CANDIDATES = ("all", "grid", "pinned")
+
+
 class PMP(AbstractController):
-    """Pontryagin's minimum principle with a constant co-state ``costate`` (kg per unit SOC, < 0)."""
+    """Pontryagin's minimum principle with a constant co-state ``costate`` (kg per unit SOC, < 0).
+
+    ``candidates`` (static) chooses among :func:`hevjax.engine_candidates`: ``"all"`` (the
+    default); ``"grid"``, without the exact-demand torque (the candidate set before it was
+    added; for sensitivity studies); ``"pinned"``, engine off or exactly meeting the wheel
+    demand alone (full torque where that saturates): the optimum without load-point
+    shifting, to measure what shifting is worth."""
 
     costate: Float[Array, ""]
     n_torques: int = eqx.field(static=True, default=41)
+    candidates: str = eqx.field(static=True, default="all")
+
+    def __check_init__(self):
+        if self.candidates not in PMP_CANDIDATES:
+            raise ValueError(f"PMP.candidates = {self.candidates!r}; allowed: {', '.join(PMP_CANDIDATES)}")
 
     def step(self, params, state, controller_state, demand):
         return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
 
     def step_constrained(self, params, state, controller_state, demand, constraint):
-        def hamiltonian(r, controls):
-            return r.fuel + self.costate * (r.soc - state.soc)
+        n = self.n_torques
 
-        return _minimise(params, state, demand, self.n_torques, hamiltonian, constraint), controller_state
+        def hamiltonian(r, controls):
+            h = r.fuel + self.costate * (r.soc - state.soc)
+            index = jnp.arange(candidate_count(n))
+            if self.candidates == "grid":
+                return jnp.where(index == n + 1, jnp.inf, h)
+            if self.candidates == "pinned":
+                saturated = controls.engine_torque[n + 1] >= controls.engine_torque[n]
+                return jnp.where((index == 0) | (index == n + 1) | ((index == n) & saturated), h, jnp.inf)
+            return h
+
+        return _minimise(params, state, demand, n, hamiltonian, constraint), controller_state
 
 
 class Replay(AbstractController):
@@ -82,7 +106,7 @@ class Replay(AbstractController):
 
     def step(self, params, state, k, demand):
         controls = engine_candidates(params, demand, self.n_torques)
-        i = jnp.clip(self.choice[k], 0, self.n_torques)
+        i = jnp.clip(self.choice[k], 0, candidate_count(self.n_torques) - 1)
         return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), k + 1
 
 
@@ -93,8 +117,11 @@ def equivalence_factor(params, costate):
 
 
 def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16, costate_range=(-2.0, 0.0),
-              soc_tolerance: float = 0.002, bucket_steps: int = 1200, progress=None) -> dict:
+              soc_tolerance: float = 0.002, bucket_steps: int = 1200, candidates: str = "all",
+              progress=None) -> dict:
     """Co-state per cycle by bisection on the final SOC; returns NumPy arrays per cycle.
+
+    ``candidates``: see :class:`PMP`.
 
     ``reachable``: the target lies between the final SOCs at the two ends of
     ``costate_range``; ``converged``: the final SOC is within ``soc_tolerance``.
@@ -108,7 +135,8 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
         m = len(idx)
 
         def run(values):
-            s = simulate_per_cycle(params, PMP(costate=jnp.asarray(values), n_torques=n_torques), batch).summary
+            s = simulate_per_cycle(params, PMP(costate=jnp.asarray(values), n_torques=n_torques,
+                                               candidates=candidates), batch).summary
             return np.asarray(s.soc_final)
 
         lo = np.full(m, costate_range[0])  # most negative: charges most, highest final SOC
@@ -153,8 +181,8 @@ def _dp_model(params, n_torques, event_cost=None):
 
 
 def dp_controls(n_torques: int):
-    """The DP's control grid: candidate indices 0 (off), 1..n_torques (engine on)."""
-    return jnp.arange(n_torques + 1, dtype=jnp.int32)[:, None]
+    """The DP's control grid: every candidate index of :func:`hevjax.engine_candidates`."""
+    return jnp.arange(candidate_count(n_torques), dtype=jnp.int32)[:, None]
 
 
 @eqx.filter_jit

@@ -286,17 +286,33 @@ def evaluate_candidates(params: VehicleParams, state: PowertrainState, controls:
 
 
 def engine_candidates(params: VehicleParams, demand: Demand, n: int) -> Control:
-    """Engine off, then ``n`` running candidates evenly spaced on ``[0, T_max]`` at the step's speed.
+    """The control candidates of every optimising strategy at one step.
 
-    ``n`` is static. Returns a :class:`Control` with leading axis ``n + 1``.
+    Index 0: engine off; 1..n: engine on at ``n`` torques evenly spaced on ``[0, T_max]``
+    at the step's engine speed (index ``n`` is full torque); ``n + 1``: engine on at exactly
+    the torque that meets the wheel demand with the engine alone
+    (:func:`engine_torque_for_demand`, capped at ``T_max``; 0 N m when the wheels brake).
+    ``n`` is static. Returns a :class:`Control` with leading axis ``n + 2``.
     """
     t = params.transmission
     _, wheel_speed = wheel_demand(params, demand)
     gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
     speed = jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
-    levels = jnp.linspace(0.0, 1.0, n) * engine_max_torque(params, speed)
-    return Control(engine_on=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(n, bool)]),
-                   engine_torque=jnp.concatenate([jnp.zeros(1, levels.dtype), levels]))
+    t_max = engine_max_torque(params, speed)
+    levels = jnp.linspace(0.0, 1.0, n) * t_max
+    exact = jnp.minimum(engine_torque_for_demand(params, demand), t_max).astype(levels.dtype)
+    return Control(engine_on=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(n + 1, bool)]),
+                   engine_torque=jnp.concatenate([jnp.zeros(1, levels.dtype), levels, exact[None]]))
+
+
+def candidate_count(n: int) -> int:
+    """Number of candidates :func:`engine_candidates` returns for ``n`` grid torques (static)."""
+    return n + 2
+
+
+def full_torque_candidates(n: int) -> Bool[Array, " n_candidates"]:
+    """Mask of the full-torque candidate (index ``n``) among :func:`engine_candidates`'s."""
+    return jnp.arange(candidate_count(n)) == n
 
 
 def shift_gears(params: VehicleParams, speed: Float[Array, " n_samples"], wheel_torque: Float[Array, " n_steps"]):

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._generate import KINDS
 from ._io import save_figure, write_atomic, write_json
 from ._metrics import DWELL_BIN_EDGES_S
 
@@ -34,11 +35,15 @@ EVENT_LIMIT = 2.0
 
 
 def _row(name, r, thermal=None):
-    gain = None if thermal is None else 100 * (1 - r["fuel_l_per_100km_corrected"] / thermal)
-    return dict(strategy=name, fuel_l_per_100km=r["fuel_l_per_100km_corrected"],
+    """A table row of result ``r``; ``thermal``: the pure-thermal result the gains are taken against."""
+    corr, mean = "fuel_l_per_100km_corrected", "fuel_l_per_100km_corrected_cycle_mean"
+    gain = None if thermal is None else 100 * (1 - r[corr] / thermal[corr])
+    gain_mean = None if thermal is None else 100 * (1 - r[mean] / thermal[mean])
+    return dict(strategy=name, fuel_l_per_100km=r[corr], fuel_l_per_100km_cycle_mean=r[mean],
                 fuel_l_per_100km_raw=r["fuel_l_per_100km"], engine_events_per_min=r["engine_events_per_min"],
                 final_soc_pct=100 * r["final_soc_mean"], final_soc_min_pct=100 * r["final_soc_min"],
                 soc_min_pct=100 * r["soc_min"], soc_max_pct=100 * r["soc_max"], gain_vs_thermal_pct=gain,
+                gain_vs_thermal_pct_cycle_mean=gain_mean,
                 short_dwell_share_pct=100 * r["short_dwell_share"], rule_counts=r.get("rule_counts", {}))
 
 
@@ -55,9 +60,12 @@ def _markdown(title, rows, columns):
     return "\n".join(lines) + "\n"
 
 
-MAIN_COLUMNS = [("strategy", "strategy"), ("fuel l/100km (SOC-corrected)", "fuel_l_per_100km"),
-                ("fuel l/100km (raw)", "fuel_l_per_100km_raw"), ("engine events/min", "engine_events_per_min"),
-                ("final SOC %", "final_soc_pct"), ("gain vs thermal %", "gain_vs_thermal_pct")]
+MAIN_COLUMNS = [("strategy", "strategy"), ("fuel l/100km (SOC-corrected, total/total)", "fuel_l_per_100km"),
+                ("fuel l/100km (SOC-corrected, mean of cycles)", "fuel_l_per_100km_cycle_mean"),
+                ("fuel l/100km (raw, total/total)", "fuel_l_per_100km_raw"),
+                ("engine events/min", "engine_events_per_min"), ("final SOC %", "final_soc_pct"),
+                ("gain vs thermal % (total/total)", "gain_vs_thermal_pct"),
+                ("gain vs thermal % (mean of cycles)", "gain_vs_thermal_pct_cycle_mean")]
 
 
 def sweep_panels(rows, xkey, xlabel, title, path, logx=False) -> None:
@@ -130,7 +138,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
     for name in ("thermal", "pmp"):
         ctrl, per_cycle, info = build_strategy(name, params, cycles)
         res[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
-    thermal = res["thermal"]["fuel_l_per_100km_corrected"]
+    thermal = res["thermal"]
 
     # --- SDP calibration (3.2.1) ---------------------------------------------------------------
     maps = {}
@@ -199,6 +207,22 @@ def reproduce(out_dir, *, progress=print) -> dict:
            _row("SDP unconstrained", sdp_free, thermal), _row("SDP", sdp_cal, thermal),
            _row("ECMS unconstrained", ecms_free, thermal), _row("ECMS", ecms_cal, thermal)]
     tables["3_1"] = ("Table 3.1: fuel on random100 (limit of 2 events/min)", t31, MAIN_COLUMNS)
+    kind_rows, kind_cols = [], [("strategy", "strategy")]
+    for kind in KINDS:
+        kind_cols += [(f"{kind}: cycles", f"{kind}_n"), (f"{kind}: gain % (total/total)", f"{kind}_gain"),
+                      (f"{kind}: gain % (mean of cycles)", f"{kind}_gain_mean")]
+    for name, r in (("PMP", res["pmp"]), ("SDP unconstrained", sdp_free), ("SDP", sdp_cal),
+                    ("ECMS unconstrained", ecms_free), ("ECMS", ecms_cal)):
+        row = dict(strategy=name)
+        for kind in KINDS:
+            k, b = r["by_kind"].get(kind), thermal["by_kind"].get(kind)
+            if k and b:
+                row.update({f"{kind}_n": k["n_cycles"],
+                            f"{kind}_gain": 100 * (1 - k["fuel_l_per_100km_corrected"] / b["fuel_l_per_100km_corrected"]),
+                            f"{kind}_gain_mean": 100 * (1 - k["fuel_l_per_100km_corrected_cycle_mean"]
+                                                        / b["fuel_l_per_100km_corrected_cycle_mean"])})
+        kind_rows.append(row)
+    tables["3_1_kinds"] = ("Table 3.1 by cycle kind: gain vs pure thermal (SOC-corrected)", kind_rows, kind_cols)
     t32 = []
     for name, r in (("pure thermal", res["thermal"]), ("PMP", res["pmp"]), ("SDP", sdp_cal), ("ECMS", ecms_cal)):
         pct = lambda x: None if x is None else 100 * x  # noqa: E731

@@ -51,12 +51,14 @@ from ._powertrain import (
     Control,
     Demand,
     PowertrainState,
+    candidate_count,
     engine_candidates,
     evaluate_candidates,
+    full_torque_candidates,
     step,
 )
 
-MAP_FORMAT = "hevjax.SDPMap/1"
+MAP_FORMAT = "hevjax.SDPMap/2"  # /2: the candidates include the exact-demand torque
 SDP_GMRES_RESTART = 40  # Krylov dimension of one GMRES cycle in a policy evaluation
 SDP_GMRES_CYCLES = 6  # GMRES cycles at most per evaluation
 
@@ -170,9 +172,9 @@ def stage_tables(params, grid: SDPGrid, n_torques: int) -> StageTables:
     def at_va(v, a):
         d = grid_demand(params, v, a)
         controls = engine_candidates(params, d, n_torques)
-        full = jnp.arange(n_torques + 1) == n_torques
+        full = full_torque_candidates(n_torques)
         impossible = (step(params, PowertrainState(soc=params.soc_target, engine_on=jnp.ones((), bool)),
-                           Control(engine_on=controls.engine_on[-1], engine_torque=controls.engine_torque[-1]),
+                           Control(engine_on=controls.engine_on[n_torques], engine_torque=controls.engine_torque[n_torques]),
                            d).status & _UNMET) != 0
 
         def at_x(x):
@@ -446,7 +448,7 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
     jax.block_until_ready(sols)
     solve_s = time.perf_counter() - t1
     maps = [_map_from_solution(params, model, grid, tables, s, a, b, n_torques) for s, a, b in zip(sols, a_arr, b_arr)]
-    info = dict(build_s=build_s, solve_s=solve_s, states=int(np.prod(grid.shape)), controls=n_torques + 1,
+    info = dict(build_s=build_s, solve_s=solve_s, states=int(np.prod(grid.shape)), controls=candidate_count(n_torques),
                 fallback_states=int(np.asarray(tables.fallback).sum()))
     return (maps if batch else maps[0]), info
 

@@ -454,7 +454,7 @@ def map_nbytes(sdp_map: SDPMap) -> int:
 def size_report(policy: SDPPolicy, sdp_map: SDPMap) -> dict:
     """Bytes of the policy and of the map, and the policy's share of each encoding of the map:
     the on-line arrays as stored, and a minimal 1-byte-per-state encoding (the index of the
-    chosen candidate of :func:`hevjax.engine_candidates`, ``n_torques + 1 <= 256`` values;
+    chosen candidate of :func:`hevjax.engine_candidates`, ``n_torques + 2 <= 256`` values;
     the torques follow from the vehicle)."""
     states = int(np.prod(sdp_map.grid.shape))
     nb, mb = policy_nbytes(policy), map_nbytes(sdp_map)

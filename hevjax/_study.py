@@ -15,6 +15,7 @@ import numpy as np
 import jax.numpy as jnp
 
 from ._control import AbstractController, Heuristic, Thermal
+from ._generate import KINDS, classify
 from ._optimal import ECMS, PMP, Replay, default_ecms_factor, dp_solve_cycles, pmp_solve
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
@@ -170,9 +171,10 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
     minutes = s["duration"] / 60.0
     dwells = s["dwell_histogram"].sum(-1)
     eff = pathway_efficiencies(s["pathway"])
+    kinds = {c.name: classify(c) for c in cycles}
     rows = {}
     for i, c in enumerate(cycles):
-        rows[c.name] = dict(
+        rows[c.name] = dict(kind=kinds[c.name],
             fuel_g=float(s["fuel"][i] * 1e3), fuel_l_per_100km=l100(s["fuel"][i], s["distance"][i]),
             fuel_l_per_100km_corrected=l100(corrected[i], s["distance"][i]),
             distance_km=float(s["distance"][i] / 1e3), duration_s=float(s["duration"][i]),
@@ -189,10 +191,10 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
     agg = pathway_efficiencies(total)
     fuel, dist = float(s["fuel"].sum()), float(s["distance"].sum())
     return dict(
-        strategy=name, n_cycles=len(cycles),
-        fuel_g=fuel * 1e3, fuel_l_per_100km=l100(fuel, dist),
-        fuel_l_per_100km_corrected=l100(float(corrected.sum()), dist),
-        distance_km=dist / 1e3, duration_s=float(s["duration"].sum()),
+        strategy=name, **fuel_averages(rows), fuel_g=fuel * 1e3,
+        by_kind={k: fuel_averages({n: r for n, r in rows.items() if kinds[n] == k}) for k in KINDS
+                 if k in kinds.values()},
+        duration_s=float(s["duration"].sum()),
         engine_events_per_min=float(s["engine_events"].sum() / minutes.sum()),
         final_soc_mean=float(s["soc_final"].mean()), final_soc_min=float(s["soc_final"].min()),
         soc_min=float(s["soc_min"].min()), soc_max=float(s["soc_max"].max()),
@@ -207,12 +209,41 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
         **(info or {}), per_cycle=rows)
 
 
+def fuel_averages(rows: dict) -> dict:
+    """Both averages of l/100 km over per-cycle rows (name -> row of :func:`summarize_runs`):
+    ``fuel_l_per_100km`` (total fuel / total distance, the distance-weighted mean) and
+    ``fuel_l_per_100km_cycle_mean`` (the mean of per-cycle figures, every cycle weighs the
+    same), and the SOC-corrected ``fuel_l_per_100km_corrected[_cycle_mean]``; with
+    ``n_cycles`` and ``distance_km``."""
+    if not rows:
+        return dict(n_cycles=0)
+    dist = np.array([r["distance_km"] for r in rows.values()])
+    out = dict(n_cycles=len(rows), distance_km=float(dist.sum()))
+    for key in ("fuel_l_per_100km", "fuel_l_per_100km_corrected"):
+        per = np.array([r[key] for r in rows.values()])
+        weighted = np.where(dist > 0, per * dist, 0.0).sum()  # = total fuel / total distance
+        out[key] = float(weighted / dist.sum()) if dist.sum() > 0 else None
+        out[key + "_cycle_mean"] = float(per.mean())
+    return out
+
+
+def _gain(fuel, base):
+    return None if fuel is None or not base else 100.0 * (1.0 - fuel / base)
+
+
 def add_gains(results: dict, baseline: str = "thermal") -> None:
-    """``gain_vs_thermal_pct`` on every strategy (from the SOC-corrected fuel), in place."""
+    """Gains against ``baseline`` on every strategy (from the SOC-corrected fuel), in place:
+    ``gain_vs_thermal_pct`` (total/total), ``gain_vs_thermal_pct_cycle_mean`` (from the means
+    of per-cycle figures), the same in ``by_kind``, and per cycle."""
     base = results.get(baseline)
+    corr, mean = "fuel_l_per_100km_corrected", "fuel_l_per_100km_corrected_cycle_mean"
     for r in results.values():
-        r["gain_vs_thermal_pct"] = (None if base is None else
-                                    100.0 * (1.0 - r["fuel_l_per_100km_corrected"] / base["fuel_l_per_100km_corrected"]))
+        r["gain_vs_thermal_pct"] = None if base is None else _gain(r[corr], base[corr])
+        r["gain_vs_thermal_pct_cycle_mean"] = None if base is None else _gain(r.get(mean), base.get(mean))
+        for kind, k in r.get("by_kind", {}).items():
+            b = None if base is None else base.get("by_kind", {}).get(kind)
+            k["gain_vs_thermal_pct"] = None if b is None else _gain(k.get(corr), b.get(corr))
+            k["gain_vs_thermal_pct_cycle_mean"] = None if b is None else _gain(k.get(mean), b.get(mean))
         for name, c in r["per_cycle"].items():
             b = None if base is None else base["per_cycle"].get(name)
             c["gain_vs_thermal_pct"] = (None if b is None else
@@ -224,15 +255,38 @@ def table(results: dict) -> str:
     def pct(x):
         return "     -" if x is None else f"{100 * x:6.1f}"
 
-    lines = [f"{'strategy':12s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} {'final SOC %':>11s} "
-             f"{'gain %':>7s} {'eta_pt %':>8s} {'Z_dir %':>7s} {'dwell<20s %':>11s} {'unmet s':>7s}"]
+    def num(x, width, digits):
+        return "-".rjust(width) if x is None else f"{x:{width}.{digits}f}"
+
+    lines = ["l/100km and corrected: total fuel / total distance; 'mean': the mean of per-cycle figures "
+             "(SOC-corrected); gains from the corrected fuel",
+             f"{'strategy':12s} {'l/100km':>8s} {'corrected':>9s} {'mean':>7s} {'events/min':>10s} "
+             f"{'final SOC %':>11s} {'gain %':>7s} {'gain mean %':>11s} {'eta_pt %':>8s} {'Z_dir %':>7s} "
+             f"{'dwell<20s %':>11s} {'unmet s':>7s}"]
     for name, r in results.items():
-        gain = r.get("gain_vs_thermal_pct")
         lines.append(f"{name:12s} {r['fuel_l_per_100km']:8.3f} {r['fuel_l_per_100km_corrected']:9.3f} "
+                     f"{num(r.get('fuel_l_per_100km_corrected_cycle_mean'), 7, 3)} "
                      f"{r['engine_events_per_min']:10.2f} {100 * r['final_soc_mean']:11.2f} "
-                     f"{'      -' if gain is None else f'{gain:7.1f}'} {pct(r['eta_powertrain'])}  "
+                     f"{num(r.get('gain_vs_thermal_pct'), 7, 1)} {num(r.get('gain_vs_thermal_pct_cycle_mean'), 11, 1)} "
+                     f"{pct(r['eta_powertrain'])}  "
                      f"{pct(r['z_direct'])} {100 * r['short_dwell_share']:11.1f} {r['unmet_s']:7.0f}")
+    kinds = [k for k in KINDS if any(k in r.get("by_kind", {}) for r in results.values())]
+    if len(kinds) > 1:
+        lines.append("")
+        lines.append("gain % by cycle kind (total/total | mean of cycles), SOC-corrected")
+        lines.append(f"{'strategy':12s} " + " ".join(f"{k + ' (' + str(_kind_count(results, k)) + ')':>19s}"
+                                                      for k in kinds))
+        for name, r in results.items():
+            cells = []
+            for k in kinds:
+                g = r.get("by_kind", {}).get(k, {})
+                cells.append(f"{num(g.get('gain_vs_thermal_pct'), 8, 1)} | {num(g.get('gain_vs_thermal_pct_cycle_mean'), 8, 1)}")
+            lines.append(f"{name:12s} " + " ".join(f"{c:>19s}" for c in cells))
     return "\n".join(lines)
+
+
+def _kind_count(results, kind):
+    return next((r["by_kind"][kind]["n_cycles"] for r in results.values() if kind in r.get("by_kind", {})), 0)
 
 
 def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int = 41,

@@ -194,6 +194,27 @@ def test_random100_set(random100):
     assert len(hevjax.load_cycles("random100,wltc_class3b")) == 101
 
 
+def test_random100_mix_follows_the_reference_kinds():
+    kinds = [hevjax.classify(c) for c in hevjax.reference_cycles()]
+    share = {k: 100 * kinds.count(k) / len(kinds) for k in RANDOM100_MIX}
+    assert sum(RANDOM100_MIX.values()) == 100
+    assert all(abs(RANDOM100_MIX[k] - share[k]) < 1 for k in RANDOM100_MIX)
+
+
+def test_random100_no_longer_than_the_longest_reference_cycle(random100):
+    reference = hevjax.reference_cycles()
+    longest_s = max(c.duration for c in reference)
+    longest_m = max(c.distance for c in reference)
+    criteria = hevjax.random100_criteria()
+    assert criteria.max_duration_s == longest_s and criteria.max_distance_km == longest_m / 1e3
+    for c in random100:
+        assert c.duration <= longest_s and c.distance <= longest_m
+        assert hevjax.plausible(c, criteria)
+    too_long = hevjax.Cycle(name="long", speed=np.concatenate([[0.0], np.full(int(longest_s) + 1, 10.0), [0.0]]),
+                            slope=np.zeros(int(longest_s) + 3))
+    assert not hevjax.plausible(too_long, criteria)
+
+
 def test_random100_regenerates_bit_for_bit(random100):
     cycles, kinds = hevjax.generate_random100()
     assert [c.name for c in cycles] == [c.name for c in random100]

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-TABLES = ("3_1", "3_2", "4_1", "4_2", "4_3", "4_4", "4_5", "4_6")
+TABLES = ("3_1", "3_1_kinds", "3_2", "4_1", "4_2", "4_3", "4_4", "4_5", "4_6")
 FIGURES = ("3_3", "3_8", "3_9", "3_13", "3_14", "3_16", "3_18", "3_20", "4_3", "4_4", "4_9", "4_10", "4_11",
            "4_14", "4_15", "4_17", "4_18", "4_19", "4_20")
 
@@ -24,4 +24,5 @@ def test_reproduce_writes_every_table_and_figure(tmp_path):
     t31 = {r["strategy"]: r for r in json.loads((tmp_path / "table_3_1.json").read_text())["rows"]}
     assert {"pure thermal", "PMP", "SDP", "ECMS", "SDP unconstrained", "ECMS unconstrained"} <= set(t31)
     for r in t31.values():
-        assert {"fuel_l_per_100km", "engine_events_per_min", "final_soc_pct", "gain_vs_thermal_pct"} <= set(r)
+        assert {"fuel_l_per_100km", "fuel_l_per_100km_cycle_mean", "engine_events_per_min", "final_soc_pct",
+                "gain_vs_thermal_pct", "gain_vs_thermal_pct_cycle_mean"} <= set(r)

@@ -193,11 +193,16 @@ def test_vmap_over_16_states_equals_loop(params):
 def test_candidates_batch(params):
     demand = _demand(12.0, 0.4, 3)
     candidates = hevjax.engine_candidates(params, demand, 21)
-    assert candidates.engine_torque.shape == (22,) and not bool(candidates.engine_on[0])
+    assert candidates.engine_torque.shape == (23,) and not bool(candidates.engine_on[0])
+    # the last candidate: the engine alone meets the wheel demand
+    exact = float(hevjax.engine_torque_for_demand(params, demand))
+    assert bool(candidates.engine_on[22]) and float(candidates.engine_torque[22]) == pytest.approx(exact, rel=1e-12)
     states = PowertrainState(soc=jnp.linspace(0.3, 0.7, 5), engine_on=jnp.zeros(5, bool))
     grid = jax.vmap(hevjax.evaluate_candidates, in_axes=(None, 0, None, None))(params, states, candidates, demand)
-    assert grid.fuel.shape == (5, 22)
+    assert grid.fuel.shape == (5, 23)
     assert float(grid.fuel[0, 0]) == 0.0
-    assert np.all(np.diff(np.asarray(grid.fuel[2, 1:])) >= 0)
+    assert np.all(np.diff(np.asarray(grid.fuel[2, 1:22])) >= 0)
     # more engine torque, less battery discharge
-    assert np.all(np.diff(np.asarray(grid.battery_current[2])) <= 1e-12)
+    assert np.all(np.diff(np.asarray(grid.battery_current[2, :22])) <= 1e-12)
+    # engine alone: no motor torque, no battery current
+    assert abs(float(grid.motor_torque[2, 22])) < 1e-9 and abs(float(grid.battery_current[2, 22])) < 1e-9

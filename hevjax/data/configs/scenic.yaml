@@ -50,11 +50,13 @@ motor:
   max_power_kw: 42.0
 
 battery:
-  map: battery_advisor_ess_nimh6_panasonic_spiral_6p5ah   # shipped ADVISOR NiMH module table
-  modules_in_series: 50
-  module_capacity_ah: 6.0            # capacity the module table was measured at
+  # ADVISOR ESS_NiMH7_rc_temp.m, Panasonic prismatic 6.5 Ah 7.2 V module (NREL HPPC, 26 degC row),
+  # instantaneous resistance of its RC model; see hevjax/data/SOURCES.md and docs/validation.md
+  map: battery_advisor_ess_nimh7_panasonic_prismatic_6p5ah_rc
+  modules_in_series: 53              # 53 x 7.2 V x 5 Ah = 1.91 kWh (the study: 1.9 kWh, 5 Ah)
+  module_capacity_ah: 6.5            # capacity the module table was measured at
   capacity_ah: 5.0                   # pack capacity Q; resistance scales by module/pack capacity
-  faradaic_efficiency: 0.905         # ADVISOR coulombic efficiency of the module
+  faradaic_efficiency: 0.99          # ADVISOR ESS_NIMH28_OVONIC.m: Ovonic NiMH HEV module (manufacturer data)
   soc_min: 0.30
   soc_max: 0.70
   soc_initial: 0.50

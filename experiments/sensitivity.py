@@ -1,0 +1,134 @@
+"""Sensitivity of the optimum to the electric path and the candidate set (docs/validation.md).
+
+    python experiments/sensitivity.py [--json out.json]
+
+For each vehicle variant: PMP (co-state bisected to final SOC = initial) on WLTC class 3b
+and on Artemis urban, its gain against pure thermal (SOC-corrected fuel), Z_direct on
+WLTC, and the worth of load-point shifting on WLTC: PMP with the engine pinned to the
+wheel demand (off, or the engine alone meeting it; ``PMP(candidates="pinned")``) minus
+free PMP, in % of thermal fuel. The pure-thermal WLTC anchor (7.406 l/100 km in the
+study) does not depend on the electric path.
+
+Rows: ``base`` is the vehicle before issue 14 (ADVISOR NIMH6 spiral module, 50 x 6 Ah
+scaled to 5 Ah, faradaic 0.905, no exact-demand candidate); each change alone on top of
+it; ``all`` (the shipped vehicle); then the choices of the shipped vehicle varied one
+at a time. Each variant is a dict edit of the shipped ``configs/scenic.yaml``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import hevjax  # noqa: E402
+from hevjax import _config  # noqa: E402
+from hevjax._study import add_gains, run_strategy  # noqa: E402
+
+STUDY_THERMAL_WLTC = 7.406
+CYCLES = ("wltc_class3b", "artemis_urban")
+NIMH6 = dict(map="battery_advisor_ess_nimh6_panasonic_spiral_6p5ah", modules_in_series=50, module_capacity_ah=6.0)
+NIMH7 = dict(map="battery_advisor_ess_nimh7_panasonic_prismatic_6p5ah_rc", modules_in_series=53,
+             module_capacity_ah=6.5)
+
+
+def shipped() -> dict:
+    import yaml
+
+    with open(_config.default_config_path(), encoding="utf-8") as fh:
+        return yaml.safe_load(fh)
+
+
+def variant(battery=None, motor=None) -> dict:
+    raw = copy.deepcopy(shipped())
+    raw["battery"].update(battery or {})
+    raw["motor"].update(motor or {})
+    return raw
+
+
+# name -> (vehicle config, PMP candidate set)
+BASE = dict(**NIMH6, faradaic_efficiency=0.905)
+VARIANTS = {
+    "base": (variant(BASE), "grid"),
+    "battery NIMH7 alone": (variant({**BASE, **NIMH7}), "grid"),
+    "faradaic 0.99 alone": (variant({**BASE, "faradaic_efficiency": 0.99}), "grid"),
+    "exact candidate alone": (variant(BASE), "all"),
+    "all (shipped)": (variant(), "all"),
+    "all, faradaic 0.95": (variant({"faradaic_efficiency": 0.95}), "all"),
+    "all, faradaic 0.905": (variant({"faradaic_efficiency": 0.905}), "all"),
+    "all, 48 modules": (variant({"modules_in_series": 48}), "all"),
+    "all, 58 modules": (variant({"modules_in_series": 58}), "all"),
+    "all, motor PM58": (variant(motor=dict(map="motor_advisor_mc_pm58_58kw", torque_scale=140 / 403.0,
+                                           speed_scale=14280 / 4000.0)), "all"),
+    "all, motor Prius JPN": (variant(motor=dict(map="motor_advisor_mc_prius_jpn_30kw", torque_scale=140 / 305.0,
+                                                speed_scale=14280 / 6000.0)), "all"),
+    "all, motor PM25": (variant(motor=dict(map="motor_advisor_mc_pm25_sachs_25kw_hybrid", torque_scale=140 / 128.0,
+                                           speed_scale=14280 / 6000.0)), "all"),
+}
+
+
+def evaluate(raw: dict, candidates: str) -> dict:
+    params = hevjax.load_vehicle(raw)
+    cycles = hevjax.load_cycles(",".join(CYCLES))
+    thermal = run_strategy(params, hevjax.Thermal(), cycles, name="thermal", per_cycle=False)
+    out = {"thermal": thermal}
+    for name, cands in (("pmp", candidates), ("pinned", "pinned")):
+        r = hevjax.pmp_solve(params, cycles, candidates=cands)
+        ctrl = hevjax.PMP(costate=np.asarray(r["costate"]), candidates=cands)
+        out[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=True, soc_offsets=())
+        out[name]["converged"] = r["converged"].tolist()
+    add_gains(out)
+    pc = {k: v["per_cycle"] for k, v in out.items()}
+    w, u = CYCLES
+    th_w = pc["thermal"][w]["fuel_l_per_100km_corrected"]
+    return dict(
+        thermal_wltc=th_w,
+        pmp_wltc=pc["pmp"][w]["fuel_l_per_100km_corrected"],
+        gain_wltc=pc["pmp"][w]["gain_vs_thermal_pct"],
+        gain_urban=pc["pmp"][u]["gain_vs_thermal_pct"],
+        z_direct_wltc=pc["pmp"][w]["z_direct"],
+        pinned_wltc=pc["pinned"][w]["fuel_l_per_100km_corrected"],
+        shifting_worth_pct=100.0 * (pc["pinned"][w]["fuel_l_per_100km_corrected"]
+                                    - pc["pmp"][w]["fuel_l_per_100km_corrected"]) / th_w,
+        converged=bool(all(out["pmp"]["converged"]) and all(out["pinned"]["converged"])),
+    )
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", help="write the rows as JSON (atomically)")
+    ap.add_argument("--only", help="row names separated by semicolons")
+    args = ap.parse_args(argv)
+    names = list(VARIANTS) if not args.only else args.only.split(";")
+    rows = {}
+    head = ("| variant | thermal WLTC l/100km | PMP WLTC l/100km | gain WLTC % | gain Artemis urban % | "
+            "Z_direct WLTC % | pinned WLTC l/100km | shifting worth % of thermal |")
+    print(head)
+    print("|" + "---|" * 8)
+    for name in names:
+        t0 = time.perf_counter()
+        r = evaluate(*VARIANTS[name])
+        r["wall_s"] = time.perf_counter() - t0
+        rows[name] = r
+        z = "-" if r["z_direct_wltc"] is None else f"{100 * r['z_direct_wltc']:.1f}"
+        print(f"| {name} | {r['thermal_wltc']:.3f} | {r['pmp_wltc']:.3f} | {r['gain_wltc']:.1f} | "
+              f"{r['gain_urban']:.1f} | {z} | {r['pinned_wltc']:.3f} | {r['shifting_worth_pct']:.2f} |"
+              + ("" if r["converged"] else " (PMP not converged)"), flush=True)
+    a = rows.get("all (shipped)")
+    if a is not None:
+        dev = 100 * (a["thermal_wltc"] / STUDY_THERMAL_WLTC - 1)
+        print(f"\nthermal WLTC anchor: {a['thermal_wltc']:.3f} l/100 km vs study {STUDY_THERMAL_WLTC}: {dev:+.2f} %")
+    if args.json:
+        hevjax._io.write_json(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
