@@ -22,22 +22,40 @@ STUDY_41 = {("SDP", 0.0): (5.22, 8016, 81.9), ("SDP", 5e-4): (2.0, 2293, 65.3), 
             ("ECMS", 0.0): (5.25, 9487, 87.9), ("ECMS", 5e-4): (1.99, 3024, 75.7), ("ECMS", 1e-3): (1.32, 1767, 66.9)}
 
 
+STUDY_THERMAL = 9.35
+
+
 def f(x, d=2):
     return "-" if x is None else f"{x:.{d}f}"
 
 
 def main(out):
+    # the study does not say how it averaged over its cycles; its gains are 1 - fuel / 9.35
     for key in ("3_1", "4_3", "4_4", "4_5", "4_6"):
         t = json.load(open(os.path.join(out, f"table_{key}.json")))
         print(f"\n{t['title']}\n")
-        print("| strategy | l/100km (corrected) | raw | events/min | final SOC % | gain % | study l/100km | study events/min"
+        print("| strategy | l/100km corrected, total/total | corrected, mean of cycles | raw, total/total | events/min "
+              "| final SOC % | gain % total/total | gain % mean of cycles | study l/100km | study events/min"
               " | study final SOC % | study gain % |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+        print("|" + "---|" * 12)
         for r in t["rows"]:
             s = STUDY.get(key, {}).get(r["strategy"]) or STUDY["3_1"].get(r["strategy"]) or (None,) * 4
-            print(f"| {r['strategy']} | {f(r['fuel_l_per_100km'], 3)} | {f(r['fuel_l_per_100km_raw'], 3)} | "
+            gain = s[3] if s[3] is not None else (None if s[0] is None else 100 * (1 - s[0] / STUDY_THERMAL))
+            print(f"| {r['strategy']} | {f(r['fuel_l_per_100km'], 3)} | {f(r.get('fuel_l_per_100km_cycle_mean'), 3)} | "
+                  f"{f(r['fuel_l_per_100km_raw'], 3)} | "
                   f"{f(r['engine_events_per_min'])} | {f(r['final_soc_pct'])} | {f(r['gain_vs_thermal_pct'], 1)} | "
-                  f"{f(s[0])} | {f(s[1])} | {f(s[2])} | {f(s[3], 1)} |")
+                  f"{f(r.get('gain_vs_thermal_pct_cycle_mean'), 1)} | "
+                  f"{f(s[0])} | {f(s[1])} | {f(s[2])} | {f(gain, 1)} |")
+    path = os.path.join(out, "table_3_1_kinds.json")
+    if os.path.exists(path):
+        t = json.load(open(path))
+        print(f"\n{t['title']}\n")
+        keys = [k for k in t["rows"][0] if k != "strategy"]
+        print("| strategy | " + " | ".join(keys) + " |")
+        print("|" + "---|" * (len(keys) + 1))
+        for r in t["rows"]:
+            print(f"| {r['strategy']} | " + " | ".join(f(r.get(k), 1) if not isinstance(r.get(k), int) else str(r[k])
+                                                    for k in keys) + " |")
     t = json.load(open(os.path.join(out, "table_3_2.json")))
     print(f"\n{t['title']}\n\n| strategy | eta_direct | eta_indirect | Z_direct | eta_powertrain | study |\n|---|---|---|---|---|---|")
     for r in t["rows"]:

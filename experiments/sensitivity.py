@@ -74,6 +74,57 @@ VARIANTS = {
 }
 
 
+MOTORS = ("all (shipped)", "all, motor PM58", "all, motor Prius JPN", "all, motor PM25")
+BATTERIES = ("base", "all (shipped)")
+
+
+def motor_generating_efficiency(raw: dict) -> dict:
+    """Motor + inverter efficiency while braking on a flat road at 10, 20 and 50 km/h with a
+    deceleration of 1 and 2 m/s^2, the motor taking all it can (its torque and power limits),
+    as the model evaluates it (``hevjax.motor_electric_power``)."""
+    import jax.numpy as jnp
+
+    params = hevjax.load_vehicle(raw)
+    t = params.transmission
+    ratio = float(t.motor_coupling_ratio * t.differential_ratio)
+    eff = float(t.motor_coupling_efficiency * t.differential_efficiency)
+    out = {}
+    for kmh in (10, 20, 50):
+        for decel in (1.0, 2.0):
+            v = kmh / 3.6
+            d = hevjax.Demand(speed=jnp.asarray(v + 0.5 * decel), acceleration=jnp.asarray(-decel),
+                              slope=jnp.asarray(0.0), gear=jnp.asarray(0, jnp.int32))  # mean speed v
+            wheel_torque, wheel_speed = hevjax.wheel_demand(params, d)
+            speed = float(wheel_speed) * ratio
+            lo, _ = hevjax.motor_torque_limits(params, jnp.asarray(speed))
+            torque = max(float(wheel_torque) * eff / ratio, float(lo))
+            p = float(hevjax.motor_electric_power(params, jnp.asarray(speed), jnp.asarray(torque)))
+            out[f"{kmh}kmh_{decel:g}"] = dict(torque_nm=torque, efficiency=p / (torque * speed))
+    return out
+
+
+def battery_figures(raw: dict) -> dict:
+    """Pack resistance, matched-load power and discharge efficiency at 10 kW over SOC 0.3-0.7."""
+    import jax.numpy as jnp
+
+    from hevjax._interp import interp1d
+    from hevjax._powertrain import battery_current, open_circuit_voltage
+
+    b = hevjax.load_vehicle(raw).battery
+    socs = np.linspace(0.3, 0.7, 41)
+    voc = np.array([float(open_circuit_voltage(b, x)) for x in socs])
+    r = np.array([float(interp1d(jnp.asarray(x), b.soc, b.discharge_resistance)) for x in socs])
+    eta = np.array([1e4 / (v * float(battery_current(b, jnp.asarray(x), jnp.asarray(1e4))[0]))
+                    for v, x in zip(voc, socs)])
+    mid = 20
+    return dict(r_discharge_ohm_at_0p5=r[mid], r_charge_ohm_at_0p5=float(interp1d(jnp.asarray(0.5), b.soc,
+                                                                                   b.charge_resistance)),
+                matched_power_kw_min=float((voc**2 / (4 * r)).min() / 1e3),
+                matched_power_kw_at_0p5=float(voc[mid] ** 2 / (4 * r[mid]) / 1e3),
+                discharge_efficiency_10kw_min=float(eta.min()), faradaic=float(b.faradaic_efficiency),
+                voc_v_at_0p5=voc[mid], energy_kwh_ocv=float(voc[mid] * float(b.capacity) / 3.6e6))
+
+
 def evaluate(raw: dict, candidates: str) -> dict:
     params = hevjax.load_vehicle(raw)
     cycles = hevjax.load_cycles(",".join(CYCLES))
@@ -121,12 +172,31 @@ def main(argv=None) -> int:
         print(f"| {name} | {r['thermal_wltc']:.3f} | {r['pmp_wltc']:.3f} | {r['gain_wltc']:.1f} | "
               f"{r['gain_urban']:.1f} | {z} | {r['pinned_wltc']:.3f} | {r['shifting_worth_pct']:.2f} |"
               + ("" if r["converged"] else " (PMP not converged)"), flush=True)
+    print("\nMotor + inverter efficiency braking on a flat road (motor torque N m / efficiency)")
+    print("| motor | " + " | ".join(f"{k} km/h, -{d} m/s²" for k in (10, 20, 50) for d in (1, 2)) + " |")
+    print("|" + "---|" * 7)
+    motors = {}
+    for name in MOTORS:
+        m = motor_generating_efficiency(VARIANTS[name][0])
+        motors[name] = m
+        print(f"| {name} | " + " | ".join(f"{x['torque_nm']:.0f} / {x['efficiency']:.3f}" for x in m.values()) + " |")
+    print("\nBattery pack (SOC 0.3-0.7)")
+    print("| vehicle | R dis / ch at 0.5, ohm | V_oc at 0.5, V | matched-load kW at 0.5 (min) | "
+          "discharge efficiency at 10 kW, min | faradaic |")
+    print("|" + "---|" * 6)
+    packs = {}
+    for name in BATTERIES:
+        b = battery_figures(VARIANTS[name][0])
+        packs[name] = b
+        print(f"| {name} | {b['r_discharge_ohm_at_0p5']:.3f} / {b['r_charge_ohm_at_0p5']:.3f} | "
+              f"{b['voc_v_at_0p5']:.1f} | {b['matched_power_kw_at_0p5']:.1f} ({b['matched_power_kw_min']:.1f}) | "
+              f"{b['discharge_efficiency_10kw_min']:.4f} | {b['faradaic']:.3f} |")
     a = rows.get("all (shipped)")
     if a is not None:
         dev = 100 * (a["thermal_wltc"] / STUDY_THERMAL_WLTC - 1)
         print(f"\nthermal WLTC anchor: {a['thermal_wltc']:.3f} l/100 km vs study {STUDY_THERMAL_WLTC}: {dev:+.2f} %")
     if args.json:
-        hevjax._io.write_json(args.json, rows)
+        hevjax._io.write_json(args.json, dict(rows=rows, motors=motors, batteries=packs))
     return 0
 
 

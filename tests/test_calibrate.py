@@ -53,7 +53,7 @@ def test_relaxed_gradient_matches_finite_differences(params, rollout):
     z = jnp.asarray([0.5, 2.0, 1.5])
     grad = jax.grad(objective)(z)
     assert np.all(np.isfinite(np.asarray(grad)))
-    for i, h in enumerate([0.05, 0.05, 0.05]):
+    for i, h in enumerate([0.01, 0.01, 0.01]):  # psi is curved at tau = 2e-5: 0.05 is too coarse a step
         e = jnp.zeros(3).at[i].set(h)
         fd = (objective(z + e) - objective(z - e)) / (2 * h)
         assert float(grad[i]) == pytest.approx(float(fd), rel=0.1, abs=2e-7)

@@ -49,15 +49,15 @@ def test_shipped_config_loads_and_converts():
     assert spec.fuel.density == pytest.approx(745.0)
     assert spec.fuel.lhv == pytest.approx(42.23e6)
     assert spec.battery.capacity == pytest.approx(18000.0)
-    assert spec.battery.module_capacity == pytest.approx(21600.0)
-    assert spec.battery.modules_in_series == 50 and isinstance(spec.battery.modules_in_series, int)
+    assert spec.battery.module_capacity == pytest.approx(6.5 * 3600)
+    assert spec.battery.modules_in_series == 53 and isinstance(spec.battery.modules_in_series, int)
     tr = spec.transmission
     assert isinstance(tr.gear_ratios, tuple) and len(tr.gear_ratios) == 6
     assert tr.shift_up_speed[-1] == pytest.approx(5000 * RPM)
     assert spec.simulation.time_step == 1.0
     for m in (spec.engine, spec.motor, spec.battery):
         assert m.map_path.is_file()
-    assert spec.battery.map_path.name == "battery_advisor_ess_nimh6_panasonic_spiral_6p5ah_25C.csv"
+    assert spec.battery.map_path.name == "battery_advisor_ess_nimh7_panasonic_prismatic_6p5ah_rc_26C.csv"
     with pytest.raises(dataclasses.FrozenInstanceError):
         spec.chassis.mass = 1.0
 
@@ -224,7 +224,12 @@ def test_shipped_maps_read():
     assert m["torque_nm"][0] < 0 < m["torque_nm"][-1]
     b = read_battery_table(spec.battery.map_path)
     assert set(b) == {"soc", "voc_v", "r_discharge_ohm", "r_charge_ohm"}
-    assert b["soc"][0] == 0.0 and b["soc"][-1] == 1.0 and b["voc_v"][5] == pytest.approx(7.6909)
+    assert b["soc"][0] == 0.0 and b["soc"][-1] == 1.0 and b["voc_v"][7] == pytest.approx(7.886)  # SOC 0.5
+    # the RC model's instantaneous resistance Rt + Re Rc / (Re + Rc), for charge and discharge alike
+    r = 0.009304 + 0.009488 * 0.004005 / (0.009488 + 0.004005)
+    assert b["r_discharge_ohm"][7] == pytest.approx(r, rel=1e-12) and b["r_charge_ohm"][7] == pytest.approx(r, rel=1e-12)
+    old = read_battery_table(spec.battery.map_path.parent / "battery_advisor_ess_nimh6_panasonic_spiral_6p5ah_25C.csv")
+    assert old["voc_v"][5] == pytest.approx(7.6909) and old["r_charge_ohm"][5] == pytest.approx(0.0196)
 
 
 ENGINE_OK = "speed_rpm,torque_Nm,fuel_g_per_s\n1000,10,0.2\n1000,50,0.6\n2000,10,0.4\n2000,50,1.1\n"

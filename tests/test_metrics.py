@@ -101,8 +101,10 @@ def test_pathway_sum_rules_hybrid(params, some_cycles):
     np.testing.assert_allclose(p["direct_in"] + p["recharge_in"], np.asarray(s.fuel) * float(params.fuel_lhv),
                                rtol=1e-12)
     eff = pathway_efficiencies(p)
-    for k in ("eta_direct", "eta_recharge", "eta_discharge", "eta_indirect", "z_direct", "eta_powertrain"):
+    for k in ("eta_direct", "eta_recharge", "eta_discharge", "eta_indirect", "eta_powertrain"):
         assert np.all((eff[k] > 0) & (eff[k] < 1)), k
+    # Z_direct = 1 where no engine energy goes to the battery (the engine alone meets every demand)
+    assert np.all((eff["z_direct"] > 0) & (eff["z_direct"] <= 1))
     np.testing.assert_allclose(eff["eta_indirect"], eff["eta_recharge"] * eff["eta_discharge"])
     z = eff["z_direct"]
     np.testing.assert_allclose(eff["eta_powertrain"], eff["eta_direct"] * z + eff["eta_indirect"] * (1 - z))

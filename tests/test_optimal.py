@@ -128,10 +128,12 @@ def test_ecms_sweep_of_42_traces_once(params):
 
 def test_cli_calibrate_ecms(tmp_path, capsys):
     out = tmp_path / "cal.json"
-    assert main(["calibrate", "ecms", "--kp", "1,3", "--psi", "0,1e-4", "--cycles", "nedc", "--s0", "3.0",
+    # (the event count is not monotone in psi everywhere, docs/ecms.md: at k_p 1 on NEDC psi 1e-4 gives 72
+    # events against 66 at psi 0; 5e-4 gives 1)
+    assert main(["calibrate", "ecms", "--kp", "1,3", "--psi", "0,5e-4", "--cycles", "nedc", "--s0", "3.0",
                  "--json", str(out), "--quiet"]) == 0
     settings = json.loads(out.read_text())["settings"]
-    assert [(r["kp"], r["psi_kg_per_event"]) for r in settings] == [(1.0, 0.0), (1.0, 1e-4), (3.0, 0.0), (3.0, 1e-4)]
+    assert [(r["kp"], r["psi_kg_per_event"]) for r in settings] == [(1.0, 0.0), (1.0, 5e-4), (3.0, 0.0), (3.0, 5e-4)]
     for r in settings:
         assert {"fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
                 "final_soc_min", "soc_min", "soc_max", "soc_window_ok", "final_soc_ok", "per_cycle"} <= set(r)

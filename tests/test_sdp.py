@@ -116,7 +116,7 @@ def test_sdp_solves_and_converges_on_a_small_grid(small_maps):
         assert np.all(np.isfinite(np.asarray(m.cost_to_go))) and np.all(np.asarray(m.cost_to_go) >= 0)
         on = np.asarray(m.engine_on)
         assert np.all(np.asarray(m.engine_torque)[~on] == 0)
-    assert info["states"] == int(np.prod(maps[0].grid.shape)) == 9 * 12 * 13 * 2 and info["controls"] == 7
+    assert info["states"] == int(np.prod(maps[0].grid.shape)) == 9 * 12 * 13 * 2 and info["controls"] == 6 + 2
 
 
 def test_sdp_cost_to_go_satisfies_bellman(params, small):
