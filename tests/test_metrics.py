@@ -232,6 +232,35 @@ def test_cli_compare_json(tmp_path, capsys):
     assert "corrected" in printed and "heuristic" in printed
 
 
+def test_cli_compare_both_averages_and_kinds(tmp_path, capsys):
+    out = tmp_path / "cmp.json"
+    cycles = ["nycc", "udds", "wltc_class3b"]  # urban, suburban, mixed by hevjax.classify
+    assert main(["compare", "--strategies", "thermal,heuristic", "--cycles", ",".join(cycles), "--json", str(out),
+                 "--quiet"]) == 0
+    data = json.loads(out.read_text())
+    for r in data["strategies"].values():
+        rows = [r["per_cycle"][c] for c in cycles]
+        dist = np.array([x["distance_km"] for x in rows])
+        for key in ("fuel_l_per_100km", "fuel_l_per_100km_corrected"):
+            per = np.array([x[key] for x in rows])
+            assert r[key] == pytest.approx(float((per * dist).sum() / dist.sum()), rel=1e-12)  # total / total
+            assert r[key + "_cycle_mean"] == pytest.approx(float(per.mean()), rel=1e-12)
+        # total / total is fuel over distance
+        fuel_l = sum(x["fuel_g"] for x in rows) / 1e3 / 0.745
+        assert r["fuel_l_per_100km"] == pytest.approx(100 * fuel_l / dist.sum(), rel=1e-9)
+        assert {x["kind"] for x in rows} == {"urban", "suburban", "mixed"}
+        assert set(r["by_kind"]) == {"urban", "suburban", "mixed"}
+        for kind, k in r["by_kind"].items():
+            (row,) = [x for x in rows if x["kind"] == kind]
+            assert k["n_cycles"] == 1 and k["fuel_l_per_100km_cycle_mean"] == pytest.approx(row["fuel_l_per_100km"])
+            assert k["gain_vs_thermal_pct"] == pytest.approx(row["gain_vs_thermal_pct"])
+    h, t = data["strategies"]["heuristic"], data["strategies"]["thermal"]
+    mean = "fuel_l_per_100km_corrected_cycle_mean"
+    assert h["gain_vs_thermal_pct_cycle_mean"] == pytest.approx(100 * (1 - h[mean] / t[mean]))
+    printed = capsys.readouterr().out
+    assert "mean" in printed and "by cycle kind" in printed and "urban (1)" in printed
+
+
 def test_cli_simulate_heuristic_json(tmp_path):
     out = tmp_path / "h.json"
     assert main(["simulate", "--strategy", "heuristic", "--cycles", "nedc", "--json", str(out), "--quiet"]) == 0
