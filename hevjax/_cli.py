@@ -245,14 +245,17 @@ def _reproduce(args) -> int:
     from ._reproduce import reproduce
 
     log = _log(args)
-    log(f"hevjax reproduce: the study on random100 -> {args.out} (about 25 minutes on 2 cores)")
+    log(f"hevjax reproduce: the study on random100 -> {args.out} (about 20 minutes on 2 cores)")
     out = reproduce(args.out, progress=log)
     if args.json:
         write_json(args.json, out)
     if args.json != "-":
+        print("SOC-corrected l/100 km, total fuel / total distance (mean of per-cycle figures)")
         for key, rows in out["tables"].items():
-            print(f"table {key.replace('_', '.')}: " + "; ".join(
-                f"{r['strategy']} {r['fuel_l_per_100km']:.3f}" for r in rows if "fuel_l_per_100km" in r))
+            fuel = [r for r in rows if "fuel_l_per_100km" in r]
+            if fuel:
+                print(f"table {key.replace('_', '.')}: " + "; ".join(
+                    f"{r['strategy']} {r['fuel_l_per_100km']:.3f} ({r['fuel_l_per_100km_cycle_mean']:.3f})" for r in fuel))
     return 0
 
 
