@@ -65,7 +65,7 @@ def main():
                dp_wltc_l100=float(hevjax.fuel_l_per_100km(params, dpw["fuel"][0], dw[0])),
                pmp_wltc_l100=float(hevjax.fuel_l_per_100km(params, fw[0], dw[0])),
                pmp_vs_dp_wltc_pct=100 * (fw[0] / dpw["fuel"][0] - 1),
-               wltc_grid_cells_per_s=1800 * 401 * 42 / run)
+               wltc_grid_cells_per_s=1800 * 401 * hevjax.candidate_count(41) / run)
     model = NumpyModel(params)
     np_fuel, np_run = _timed(lambda: dp_cycle(model, wltc[0].speed))
     out.update(numpy_dp_wltc_s=np_run, numpy_dp_wltc_fuel_kg=np_fuel, ratio_numpy_dp_to_jax_dp=np_run / run)

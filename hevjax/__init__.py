@@ -75,6 +75,7 @@ from ._powertrain import (
     Status,
     StepResult,
     battery_current,
+    candidate_count,
     cycle_demand,
     engine_candidates,
     engine_fuel_rate,
