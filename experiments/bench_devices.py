@@ -107,7 +107,7 @@ def bench_sdp(params) -> dict:
     grid = hevjax.sdp_grid(params)
     n_torques = 21
     cells = int(np.prod(grid.shape))
-    out = dict(grid=list(grid.shape), cells=cells, controls=n_torques + 1, alpha=10.0, beta=5e-4)
+    out = dict(grid=list(grid.shape), cells=cells, controls=hevjax.candidate_count(n_torques), alpha=10.0, beta=5e-4)
     _log("sdp: stage tables ...")
     mdp, out["build_s"] = _timed(lambda: jax.jit(hevjax.build_sdp, static_argnames="n_torques")(
         params, model, grid, n_torques=n_torques))

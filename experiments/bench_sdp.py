@@ -38,11 +38,11 @@ def main():
     cells = int(np.prod(grid.shape))
     out = dict(machine=f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}",
                jax=jax.__version__, backend=jax.default_backend(), grid=list(grid.shape), states=cells,
-               controls=n_torques + 1)
+               controls=hevjax.candidate_count(n_torques))
     tables_fn = jax.jit(stage_tables, static_argnums=2)
     _, t_first = timed(tables_fn, params, grid, n_torques)
     tables, t_tab = timed(tables_fn, params, grid, n_torques, repeat=3)
-    evals = cells // 2 * (n_torques + 1)
+    evals = cells // 2 * (hevjax.candidate_count(n_torques))
     out.update(tables_first_call_s=t_first, tables_s=t_tab, step_evaluations_per_s=evals / t_tab)
     mdp = hevjax.build_sdp(params, model, grid, n_torques=n_torques, tables=tables, alpha=10.0, beta=5e-4)
     j = mdp.zero_cost_to_go() + 1.0
@@ -53,7 +53,7 @@ def main():
     a_fn = jax.jit(lambda m, j, p: m.apply_policy(j, p))
     timed(a_fn, mdp, j, pi)
     _, t_a = timed(a_fn, mdp, j, pi, repeat=20)
-    out.update(bellman_backup_s=t_q, backup_cell_controls_per_s=cells * (n_torques + 1) / t_q,
+    out.update(bellman_backup_s=t_q, backup_cell_controls_per_s=cells * (hevjax.candidate_count(n_torques)) / t_q,
                policy_product_s=t_a, policy_product_cells_per_s=cells / t_a)
 
     def solve(m, a, b, p0):

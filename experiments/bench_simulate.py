@@ -49,7 +49,7 @@ def main():
     steps = sum(c.n_steps for c in cycles)
     heuristic = hevjax.Heuristic.from_config()
     batch = hevjax.batch_cycles(cycles)
-    n_cand = heuristic.candidates + 2
+    n_cand = 1 + hevjax.candidate_count(heuristic.candidates)  # the rule's target + the candidates
 
     th_compile, th_run = _time(lambda: hevjax.simulate(params, hevjax.Thermal(), batch), args.repeat)
     he_compile, he_run = _time(lambda: hevjax.simulate_cycles(params, heuristic, cycles, bucket_steps=600),
