@@ -22,6 +22,7 @@ import numpy as np
 from ._generate import KINDS
 from ._io import save_figure, write_atomic, write_json
 from ._metrics import DWELL_BIN_EDGES_S
+from ._study import gain_pct
 
 SDP_ALPHAS = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0)
 SDP_ALPHA_BETA = 0.001
@@ -37,8 +38,8 @@ EVENT_LIMIT = 2.0
 def _row(name, r, thermal=None):
     """A table row of result ``r``; ``thermal``: the pure-thermal result the gains are taken against."""
     corr, mean = "fuel_l_per_100km_corrected", "fuel_l_per_100km_corrected_cycle_mean"
-    gain = None if thermal is None else 100 * (1 - r[corr] / thermal[corr])
-    gain_mean = None if thermal is None else 100 * (1 - r[mean] / thermal[mean])
+    gain = None if thermal is None else gain_pct(r[corr], thermal[corr])
+    gain_mean = None if thermal is None else gain_pct(r[mean], thermal[mean])
     return dict(strategy=name, fuel_l_per_100km=r[corr], fuel_l_per_100km_cycle_mean=r[mean],
                 fuel_l_per_100km_raw=r["fuel_l_per_100km"], engine_events_per_min=r["engine_events_per_min"],
                 final_soc_pct=100 * r["final_soc_mean"], final_soc_min_pct=100 * r["final_soc_min"],
@@ -217,10 +218,9 @@ def reproduce(out_dir, *, progress=print) -> dict:
         for kind in KINDS:
             k, b = r["by_kind"].get(kind), thermal["by_kind"].get(kind)
             if k and b:
-                row.update({f"{kind}_n": k["n_cycles"],
-                            f"{kind}_gain": 100 * (1 - k["fuel_l_per_100km_corrected"] / b["fuel_l_per_100km_corrected"]),
-                            f"{kind}_gain_mean": 100 * (1 - k["fuel_l_per_100km_corrected_cycle_mean"]
-                                                        / b["fuel_l_per_100km_corrected_cycle_mean"])})
+                corr, mean = "fuel_l_per_100km_corrected", "fuel_l_per_100km_corrected_cycle_mean"
+                row.update({f"{kind}_n": k["n_cycles"], f"{kind}_gain": gain_pct(k[corr], b[corr]),
+                            f"{kind}_gain_mean": gain_pct(k[mean], b[mean])})
         kind_rows.append(row)
     tables["3_1_kinds"] = ("Table 3.1 by cycle kind: gain vs pure thermal (SOC-corrected)", kind_rows, kind_cols)
     t32 = []

@@ -189,9 +189,8 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
             **{k: _nan_to_none(v[i]) for k, v in eff.items()})
     total = {k: v.sum() for k, v in s["pathway"].items()}
     agg = pathway_efficiencies(total)
-    fuel, dist = float(s["fuel"].sum()), float(s["distance"].sum())
     return dict(
-        strategy=name, **fuel_averages(rows), fuel_g=fuel * 1e3,
+        strategy=name, **fuel_averages(rows), fuel_g=float(s["fuel"].sum()) * 1e3,
         by_kind={k: fuel_averages({n: r for n, r in rows.items() if kinds[n] == k}) for k in KINDS
                  if k in kinds.values()},
         duration_s=float(s["duration"].sum()),
@@ -227,7 +226,8 @@ def fuel_averages(rows: dict) -> dict:
     return out
 
 
-def _gain(fuel, base):
+def gain_pct(fuel, base):
+    """Gain of ``fuel`` against ``base`` in % (``None`` when either is undefined)."""
     return None if fuel is None or not base else 100.0 * (1.0 - fuel / base)
 
 
@@ -238,12 +238,12 @@ def add_gains(results: dict, baseline: str = "thermal") -> None:
     base = results.get(baseline)
     corr, mean = "fuel_l_per_100km_corrected", "fuel_l_per_100km_corrected_cycle_mean"
     for r in results.values():
-        r["gain_vs_thermal_pct"] = None if base is None else _gain(r[corr], base[corr])
-        r["gain_vs_thermal_pct_cycle_mean"] = None if base is None else _gain(r.get(mean), base.get(mean))
+        r["gain_vs_thermal_pct"] = None if base is None else gain_pct(r[corr], base[corr])
+        r["gain_vs_thermal_pct_cycle_mean"] = None if base is None else gain_pct(r.get(mean), base.get(mean))
         for kind, k in r.get("by_kind", {}).items():
             b = None if base is None else base.get("by_kind", {}).get(kind)
-            k["gain_vs_thermal_pct"] = None if b is None else _gain(k.get(corr), b.get(corr))
-            k["gain_vs_thermal_pct_cycle_mean"] = None if b is None else _gain(k.get(mean), b.get(mean))
+            k["gain_vs_thermal_pct"] = None if b is None else gain_pct(k.get(corr), b.get(corr))
+            k["gain_vs_thermal_pct_cycle_mean"] = None if b is None else gain_pct(k.get(mean), b.get(mean))
         for name, c in r["per_cycle"].items():
             b = None if base is None else base["per_cycle"].get(name)
             c["gain_vs_thermal_pct"] = (None if b is None else
