@@ -11,8 +11,16 @@ from ._calibrate import (
     relaxed_rollout,
     relaxed_step,
 )
-from ._config import VehicleSpec, default_config_path, load_config, load_strategy_config
-from ._control import AbstractController, EngineConstraint, Heuristic, Thermal
+from ._artefact import ArtefactError, CacheWarning
+from ._config import (
+    PlausibilityWarning,
+    VehicleSpec,
+    default_config_path,
+    load_config,
+    load_strategy_config,
+    plausibility_errors,
+)
+from ._control import AbstractController, EngineConstraint, Heuristic, Thermal, least_unmet
 from ._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
 from ._optimal import (
     ECMS,
@@ -28,6 +36,7 @@ from ._cycles import (
     Cycle,
     CycleBatch,
     batch_cycles,
+    check_time_step,
     cycle_csv_text,
     cycle_statistics,
     load_cycle,
@@ -37,6 +46,7 @@ from ._cycles import (
     random100_kinds,
     random100_names,
     reference_cycles,
+    resample_cycle,
     shipped_cycles,
 )
 from ._generate import (
@@ -118,6 +128,7 @@ from ._sdp_mlp import (
 from ._sharding import device_mesh, resolve_devices
 from ._study import calibrate_ecms, calibrate_sdp, run_strategy
 from . import _io
+from ._limits import memory_limit_gb
 from ._validation import engine_fit_report
 
 __version__ = "0.1.0"

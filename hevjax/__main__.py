@@ -1,7 +1,5 @@
 """``python -m hevjax``: the ``hevjax`` command."""
 
-import sys
+from ._cli import run
 
-from ._cli import main
-
-sys.exit(main())
+run()

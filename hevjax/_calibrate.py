@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._control import admissible, demand_impossible
+from ._control import admissible, demand_impossible, least_unmet
 from ._optimal import ECMS, default_ecms_factor
 from ._powertrain import (PowertrainState, candidate_count, cycle_demand, engine_candidates, evaluate_candidates,
                           full_torque_candidates, mean_speed)
@@ -74,13 +74,14 @@ def relaxed_step(params, controller: ECMS, soc, p_on, demand, temperature):
 
     Returns ``(fuel kg, next SOC, next engine-on probability, expected event)``: weighted
     means over the admissible candidates of :func:`hevjax.engine_candidates`, weights
-    ``softmax(-H / temperature)``; engine off when no candidate is admissible (as ECMS)."""
+    ``softmax(-H / temperature)``; :func:`~hevjax._control.least_unmet` when no candidate is
+    admissible (as ECMS)."""
     n = controller.n_torques
     controls = engine_candidates(params, demand, n)
     r = evaluate_candidates(params, PowertrainState(soc=soc, engine_on=jnp.zeros((), bool)), controls, demand)
     full = full_torque_candidates(n)
     ok = admissible(r.status, full, demand_impossible(params, demand, n))
-    ok = jnp.where(ok.any(), ok, jnp.arange(candidate_count(n)) == 0)
+    ok = jnp.where(ok.any(), ok, jnp.arange(candidate_count(n)) == least_unmet(r))
     # ties (e.g. engine off or on at zero torque while braking, psi = 0) go to the lower index, as argmin's
     h = controller.equivalent_fuel(params, soc, p_on, r, controls) + TIE_BREAK * jnp.arange(candidate_count(n))
     h_min = jax.lax.stop_gradient(jnp.min(jnp.where(ok, h, jnp.inf)))

@@ -1,9 +1,21 @@
-"""The ``hevjax`` command."""
+"""The ``hevjax`` command.
+
+Exit codes: 0 success; 1 ``sdp solve`` did not converge; 2 bad input or configuration
+(a one-line message naming what is wrong, on stderr); 3 some cycle is infeasible (demand
+unmet, target SOC unreachable, no DP path): results are printed and written, flagged, with a
+warning on stderr (``--allow-infeasible``: exit 0); 130 interrupted (Ctrl-C).
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
+
+EXIT_ERROR = 2
+EXIT_INFEASIBLE = 3
+EXIT_INTERRUPTED = 130
 
 
 def _enable_x64():
@@ -25,8 +37,15 @@ def _run_strategies(args, names, default_cycles):
     bad = [n for n in names if n not in strategy_names()]
     if bad:
         raise ValueError(f"strategy {bad[0]!r}; allowed: {', '.join(strategy_names())}")
+    _check_outputs(args, cache=("sdp" in names and getattr(args, "map", None) is None) or "sdp-mlp" in names)
+    if getattr(args, "map", None) is not None and not os.path.isfile(args.map):
+        raise ValueError(f"--map {args.map!r}: no such file; allowed: an SDP map written by 'hevjax sdp solve'")
     params = load_vehicle(args.config)
-    cycles = load_cycles(args.cycles or default_cycles)
+    cycles = _load_cycles(args, params, default_cycles)
+    if getattr(args, "map", None) is not None:
+        from ._sdp import load_sdp_map
+
+        load_sdp_map(args.map, params)  # verified before any work
     steps = sum(c.n_steps for c in cycles)
     run = list(names)
     if "thermal" not in run:
@@ -45,13 +64,14 @@ def _run_strategies(args, names, default_cycles):
             log(f"{tag}: the MLP policy (map solved and network fitted on first use, about two minutes, "
                 "then cached) ...")
         ctrl, per_cycle, info = build_strategy(
-            name, params, cycles, args.strategy_config,
+            name, params, cycles, args.strategy_config, sdp_map=getattr(args, "map", None),
             progress=lambda *a, tag=tag: log(f"{tag}: ... {'/'.join(str(x) for x in a)}"))
         log(f"{tag}: simulating ...")
         results[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
         results[name]["wall_s"] = time.perf_counter() - t0
-        log(f"  [{i + 1}/{len(run)}] {name}: {results[name]['fuel_l_per_100km_corrected']:.3f} l/100 km "
-            f"(corrected) in {results[name]['wall_s']:.1f} s")
+        log(f"  [{i + 1}/{len(run)}] {name}: {_num(results[name]['fuel_l_per_100km_corrected'], 0, 3)} l/100 km "
+            f"(corrected) in {results[name]['wall_s']:.1f} s"
+            + ("" if results[name]["feasible"] else f"; INFEASIBLE on {len(results[name]['infeasible_cycles'])} cycle(s)"))
     add_gains(results)
     return params, cycles, {n: results[n] for n in names}
 
@@ -68,12 +88,12 @@ def _simulate(args) -> int:
         print(f"{'cycle':28s} {'l/100km':>8s} {'corrected':>9s} {'km':>8s} {'s':>6s} {'events/min':>10s} "
               f"{'final SOC':>9s} {'unmet s':>7s}")
         for name, r in result["per_cycle"].items():
-            print(f"{name:28s} {r['fuel_l_per_100km']:8.3f} {r['fuel_l_per_100km_corrected']:9.3f} "
+            print(f"{name:28s} {_num(r['fuel_l_per_100km'], 8, 3)} {_num(r['fuel_l_per_100km_corrected'], 9, 3)} "
                   f"{r['distance_km']:8.3f} {r['duration_s']:6.0f} {r['engine_events_per_min']:10.2f} "
-                  f"{r['soc_final']:9.3f} {r['unmet_s']:7.0f}")
+                  f"{r['soc_final']:9.3f} {r['unmet_s']:7.0f}" + ("" if r["feasible"] else "  INFEASIBLE"))
         print()
         print(table(results))
-    return 0
+    return _verdict(args, results)
 
 
 def _compare(args) -> int:
@@ -91,7 +111,60 @@ def _compare(args) -> int:
                                    strategies=results))
     if args.json != "-":
         print(table(results))
-    return 0
+    return _verdict(args, results)
+
+
+def _num(x, width, digits):
+    """A figure for a table: ``infeasible``/``-`` for an undefined one, never a number that looks valid."""
+    return "-".rjust(width) if x is None else f"{x:{width}.{digits}f}"
+
+
+def _verdict(args, results: dict) -> int:
+    """Warn on stderr about infeasible cycles; the exit code (see the module docstring)."""
+    bad = {n: r for n, r in results.items() if not r.get("feasible", True)}
+    if not bad:
+        return 0
+    for name, r in bad.items():
+        rows = [(c, row) for c, row in r["per_cycle"].items() if not row["feasible"]]
+        first_cycle, first = rows[0]
+        print(f"hevjax: warning: {name} is infeasible on {len(rows)} of {len(r['per_cycle'])} cycle(s); "
+              f"{first_cycle}: {'; '.join(first['infeasible_reasons'])}"
+              + ("" if len(rows) == 1 else f" (and {len(rows) - 1} more, see the JSON's infeasible_reasons)"),
+              file=sys.stderr)
+    if getattr(args, "allow_infeasible", False):
+        return 0
+    print(f"hevjax: exit code {EXIT_INFEASIBLE}: infeasible results (pass --allow-infeasible to accept them)",
+          file=sys.stderr)
+    return EXIT_INFEASIBLE
+
+
+def _check_outputs(args, cache: bool = False) -> None:
+    """Every output target of the command is checked before any work (``ValueError``)."""
+    from ._io import check_writable
+
+    check_writable(getattr(args, "json", None), "--json")
+    check_writable(getattr(args, "plot", None), "--plot")
+    if cache:
+        from ._sdp import cache_dir
+
+        check_writable(cache_dir(), "the cache folder (HEVJAX_CACHE_DIR)", folder=True)
+
+
+def _load_cycles(args, params, default):
+    """The cycles of ``--cycles`` (``default`` when the option is not given), checked against the
+    vehicle's time step (``--resample``: resampled to it)."""
+    from ._cycles import check_time_step, load_cycles, resample_cycle
+
+    spec = default if args.cycles is None else args.cycles
+    if not spec.strip():
+        raise ValueError(f"--cycles {args.cycles!r}; allowed: a shipped cycle name, 'random100', a comma list or "
+                         "CSV paths")
+    cycles = load_cycles(spec)
+    step = float(params.time_step)
+    if getattr(args, "resample", False):
+        cycles = [c if math.isclose(c.time_step, step) else resample_cycle(c, step) for c in cycles]
+    check_time_step(cycles, step)
+    return cycles
 
 
 def _floats(text, flag):
@@ -99,9 +172,15 @@ def _floats(text, flag):
         values = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise ValueError(f"{flag} {text!r}; allowed: a comma list of numbers") from None
-    if not values or any(v < 0 for v in values):
-        raise ValueError(f"{flag} {text!r}; allowed: a comma list of numbers >= 0")
+    if not values or any(not math.isfinite(v) or v < 0 for v in values):
+        raise ValueError(f"{flag} {text!r}; allowed: a comma list of finite numbers >= 0")
     return values
+
+
+def _positive(value, flag):
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{flag} {value!r}; allowed: a finite number > 0")
+    return value
 
 
 def _calibrate(args) -> int:
@@ -111,14 +190,16 @@ def _calibrate(args) -> int:
     from ._study import calibrate_ecms
 
     log = _log(args)
+    _positive(args.s0, "--s0")
     gradient = args.method == "gradient"
     args.kp = args.kp if args.kp is not None else ("1" if gradient else "0.3,1,2,3,4,5")
     args.psi = args.psi if args.psi is not None else ("5e-4" if gradient else "0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3")
     if gradient:
         return _calibrate_gradient(args, log)
     kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
+    _check_outputs(args)
     params = load_vehicle(args.config)
-    cycles = load_cycles(args.cycles)
+    cycles = _load_cycles(args, params, "random100")
     log(f"hevjax calibrate ecms: {len(kps)} x {len(psis)} settings on {len(cycles)} cycle(s); "
         "s0 from PMP on the reference cycles unless --s0 ...")
     results = calibrate_ecms(params, cycles, kps, psis, s0=args.s0,
@@ -147,8 +228,9 @@ def _calibrate_gradient(args, log) -> int:
     if len(kps) != 1 or len(psis) != 1:
         raise ValueError(f"--method gradient takes one starting --kp and one --psi, got --kp {args.kp!r} --psi "
                          f"{args.psi!r}; allowed: single numbers (default: the study's k_p 1, psi 5e-4)")
+    _check_outputs(args)
     params = load_vehicle(args.config)
-    cycles = load_cycles(args.cycles)
+    cycles = _load_cycles(args, params, "random100")
     log(f"hevjax calibrate ecms --method gradient: relaxed ECMS on {len(cycles)} cycle(s), start k_p {kps[0]:g}, "
         f"psi {psis[0]:g}; {args.outer_iterations} x {args.inner_steps} Adam steps")
     r = calibrate_ecms_gradient(params, cycles, s0=args.s0, s0_reference=args.s0, kp=kps[0], psi=psis[0],
@@ -181,8 +263,10 @@ def _calibrate_heuristic(args) -> int:
     from ._params import load_vehicle
 
     log = _log(args)
+    _positive(args.s0, "--s0")
+    _check_outputs(args)
     params = load_vehicle(args.config)
-    cycles = load_cycles(args.cycles)
+    cycles = _load_cycles(args, params, "random100")
     start = Heuristic.from_config(args.strategy_config)
     log(f"hevjax calibrate heuristic: relaxed rule-based strategy on {len(cycles)} cycle(s), start soc_low "
         f"{float(start.soc_low):g}, soc_high {float(start.soc_high):g}, engine_min_power "
@@ -219,8 +303,9 @@ def _calibrate_sdp(args) -> int:
 
     log = _log(args)
     alphas, betas = _floats(args.alpha, "--alpha"), _floats(args.beta, "--beta")
+    _check_outputs(args)
     params = load_vehicle(args.config)
-    cycles = load_cycles(args.cycles)
+    cycles = _load_cycles(args, params, "random100")
     spec = load_strategy_config(args.strategy_config).sdp
     log(f"hevjax calibrate sdp: {len(alphas)} x {len(betas)} maps (about 15 s each after the first), "
         f"then one sweep on {len(cycles)} cycle(s) ...")
@@ -245,6 +330,10 @@ def _reproduce(args) -> int:
     from ._reproduce import reproduce
 
     log = _log(args)
+    from ._io import check_writable
+
+    check_writable(args.out, "--out", folder=True)
+    _check_outputs(args, cache=True)
     log(f"hevjax reproduce: the study on random100 -> {args.out} (about 20 minutes on 2 cores)")
     out = reproduce(args.out, progress=log)
     if args.json:
@@ -290,6 +379,7 @@ def _cycles_show(args) -> int:
     from ._cycles import cycle_statistics, load_cycles
     from ._io import write_atomic_bytes, write_json
 
+    _check_outputs(args)
     cycles = load_cycles(args.name)
     if len(cycles) != 1:
         return _print_stats(args, cycles)
@@ -332,6 +422,10 @@ def _cycles_generate(args) -> int:
     log = _log(args)
     if args.n < 1:
         raise ValueError(f"--n {args.n}; allowed: >= 1")
+    from ._io import check_writable
+
+    check_writable(args.out, "--out", folder=True)
+    _check_outputs(args)
     model = load_driver_model(args.model) if args.model else reference_driver_model()
     mix = {args.kind: args.n} if args.kind != "all" else None
     log(f"hevjax cycles generate: {args.n} cycles, seed {args.seed}, kinds {args.kind}")
@@ -350,7 +444,11 @@ def _cycles_model(args) -> int:
     from ._io import write_json
     from ._markov import describe, fit_driver_model, save_driver_model
 
-    model = fit_driver_model(load_cycles(args.cycles)) if args.cycles else reference_driver_model()
+    from ._io import check_writable
+
+    check_writable(args.out, "--out")
+    _check_outputs(args)
+    model = fit_driver_model(load_cycles(args.cycles)) if args.cycles is not None else reference_driver_model()
     save_driver_model(model, args.out)
     summary = describe(model)
     if args.json:
@@ -373,12 +471,19 @@ def _sdp_solve(args) -> int:
     from ._sdp import save_sdp_map, sdp_grid, sdp_solve
 
     log = _log(args)
+    from ._io import check_writable
+
+    check_writable(args.out, "--out")
+    _check_outputs(args)
     spec = load_strategy_config(args.strategy_config).sdp
     alpha = spec.alpha if args.alpha is None else args.alpha
     beta = spec.beta if args.beta is None else args.beta
+    if args.soc_points is not None and args.soc_points < 3:
+        raise ValueError(f"--soc-points {args.soc_points}; allowed: an integer >= 3")
     params = load_vehicle(args.config)
     model = load_driver_model(args.model) if args.model else None
-    grid = sdp_grid(params, n_soc=args.soc_points or spec.soc_points, speed_step=spec.speed_step,
+    grid = sdp_grid(params, n_soc=spec.soc_points if args.soc_points is None else args.soc_points,
+                    speed_step=spec.speed_step,
                     acceleration_step=spec.acceleration_step, acceleration_limit=spec.acceleration_limit)
     log(f"hevjax sdp solve: grid {' x '.join(str(n) for n in grid.shape)} states, {spec.torques + 1} controls, "
         f"alpha {alpha:g}, beta {beta:g} (compiling, then policy iteration) ...")
@@ -416,6 +521,19 @@ def build_parser() -> argparse.ArgumentParser:
                        help="strategy calibration YAML (default: configs/strategies.yaml, shipped)")
         p.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
         p.add_argument("--quiet", action="store_true", help="no progress output")
+        p.add_argument("--map", default=None, metavar="MAP",
+                       help="SDP map (.npz, from 'hevjax sdp solve') for the sdp strategy (default: the cached map "
+                            "of the strategy config, solved on first use)")
+        checks(p)
+
+    def checks(p, infeasible=True):
+        p.add_argument("--resample", action="store_true",
+                       help="resample cycles to the vehicle's time step (default: a mismatch is an error)")
+        p.add_argument("--strict", action="store_true",
+                       help="implausible values (mass, power, capacity, slope) are errors, not warnings")
+        if infeasible:
+            p.add_argument("--allow-infeasible", action="store_true",
+                           help=f"exit 0 even when a cycle is infeasible (default: exit {EXIT_INFEASIBLE}, flagged)")
 
     sim = sub.add_parser("simulate", help="simulate one strategy on driving cycles")
     sim.add_argument("--strategy", default="thermal", choices=strategy_names(), help="energy-management strategy")
@@ -447,6 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     ce.add_argument("--config", default=None, help="vehicle YAML")
     ce.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
     ce.add_argument("--quiet", action="store_true")
+    checks(ce, infeasible=False)
     ce.set_defaults(func=_calibrate)
     ch = csub_.add_parser("heuristic", help="the rule-based strategy's thresholds by gradient (optax, relaxed)")
     ch.add_argument("--cycles", default="random100", help="cycles (default: random100)")
@@ -459,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     ch.add_argument("--learning-rate", type=float, default=0.25, help="Adam step (scaled coordinates)")
     ch.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
     ch.add_argument("--quiet", action="store_true")
+    checks(ch, infeasible=False)
     ch.set_defaults(func=_calibrate_heuristic)
     cs = csub_.add_parser("sdp", help="an alpha x beta grid of SDP maps, solved and swept on the cycles")
     cs.add_argument("--alpha", default="10", help="comma list of alpha (kg)")
@@ -468,6 +588,7 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--strategy-config", default=None, help="strategy YAML (the sdp grid and torques)")
     cs.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
     cs.add_argument("--quiet", action="store_true")
+    checks(cs, infeasible=False)
     cs.set_defaults(func=_calibrate_sdp)
 
     sdp = sub.add_parser("sdp", help="stochastic dynamic programming: solve the SDP map")
@@ -522,17 +643,44 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    _enable_x64()
+    import warnings
+
     try:
-        return args.func(args)
-    except ValueError as err:
+        args = build_parser().parse_args(argv)
+        _enable_x64()
+        with warnings.catch_warnings():
+            warnings.showwarning = lambda message, category, *rest, **kw: print(
+                f"hevjax: warning: {message}", file=sys.stderr)
+            if getattr(args, "strict", False):
+                from ._config import PlausibilityWarning
+
+                warnings.simplefilter("error", PlausibilityWarning)
+            return args.func(args)
+    except (ValueError, Warning) as err:  # a Warning here is a --strict plausibility check
         print(f"hevjax: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("hevjax: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # e.g. piped into head
         sys.stderr.close()
         return 0
 
 
+def run() -> None:
+    """The console entry point: :func:`main`, and its code as the exit status. After an interrupt
+    the process ends at once (``os._exit``): XLA's threads may be mid-computation, and the normal
+    interpreter shutdown could crash on them instead of exiting with 130."""
+    code = main()
+    if code == EXIT_INTERRUPTED:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -6,14 +6,24 @@ kg/m^3, C).  Conversion happens once, here.  Validation is table-driven: one
 schema per section (:data:`_SCHEMA`), one generic field checker, then a few
 cross-field checks.  Every problem is a ``ValueError`` naming the dotted key,
 the offending value and what is allowed.
+
+Values that are valid but far outside what a passenger car has (a unit slip such
+as ``mass_kg: 1.93``) issue a :class:`PlausibilityWarning` instead; make them
+errors with :func:`plausibility_errors` (or ``warnings.simplefilter("error",
+PlausibilityWarning)``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import numbers
+import os
 import pathlib
+import re
+import sys
+import warnings
 from typing import Any, Mapping
 
 import yaml
@@ -32,9 +42,45 @@ __all__ = [
     "VehicleSpec",
     "default_config_path",
     "load_config",
+    "PlausibilityWarning",
+    "plausibility_errors",
 ]
 
 _RPM = math.pi / 30.0  # rpm -> rad/s
+
+
+class PlausibilityWarning(UserWarning, ValueError):
+    """A valid input far outside what a passenger car has (likely a unit slip).
+
+    Also a ``ValueError``: when made an error (:func:`plausibility_errors`), the
+    usual ``except ValueError`` handlers report it like any invalid input.
+    """
+
+
+@contextlib.contextmanager
+def plausibility_errors(enabled: bool = True):
+    """Context manager: inside it, a :class:`PlausibilityWarning` raises (strict mode).
+
+    ``enabled=False`` leaves the warning filters as they are (handy for a CLI flag:
+    ``with plausibility_errors(args.strict): ...``). The filters are restored on exit.
+    """
+    if not enabled:
+        yield
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PlausibilityWarning)
+        yield
+
+
+_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__)) + os.sep
+
+
+def warn_implausible(message: str) -> None:
+    """Issue a :class:`PlausibilityWarning` attributed to the first caller outside hevjax."""
+    frame, level = sys._getframe(0), 1
+    while frame.f_back is not None and frame.f_code.co_filename.startswith(_PACKAGE_DIR):
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, PlausibilityWarning, stacklevel=level)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,6 +280,16 @@ _SCHEMA: dict[str, tuple[type, dict[str, tuple[str, str, float, str | None]]]] =
 _TOP_KEYS = ("name", *_SCHEMA)
 _MAX_GEARS = 10
 
+# dotted key -> (low, high, unit as written in YAML): the range of a passenger car;
+# a value outside it is valid but issues a PlausibilityWarning
+_PLAUSIBLE = {
+    "chassis.mass_kg": (500.0, 5000.0, "kg"),
+    "engine.max_power_kw": (5.0, 1000.0, "kW"),
+    "motor.max_power_kw": (5.0, 1000.0, "kW"),
+    "battery.capacity_ah": (0.5, 200.0, "Ah"),
+    "battery.module_capacity_ah": (0.5, 200.0, "Ah"),
+}
+
 
 def _is_number(x: Any) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
@@ -343,8 +399,38 @@ def _cross_checks(raw: Mapping[str, Any]) -> None:
             )
 
 
+def _plausibility_checks(raw: Mapping[str, Any], label: str) -> None:
+    """Warn (:class:`PlausibilityWarning`) for each value outside :data:`_PLAUSIBLE`."""
+    for key, (lo, hi, unit) in _PLAUSIBLE.items():
+        section, k = key.split(".")
+        x = raw[section][k]
+        if not lo <= x <= hi:
+            warn_implausible(
+                f"{key} = {x!r} {unit}: implausible for a passenger car; plausible: "
+                f"{lo:g} to {hi:g} {unit} (config {label}; check the unit)"
+            )
+
+
+class _AliasError(yaml.YAMLError):
+    """A YAML anchor or alias, refused by :class:`_UniqueKeyLoader`."""
+
+    def __init__(self, what: str, name: str, mark):
+        super().__init__(what)
+        self.what, self.name, self.mark = what, name, mark
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that rejects duplicate mapping keys instead of keeping the last."""
+    """SafeLoader that rejects duplicate mapping keys instead of keeping the last,
+    refuses anchors and aliases (no alias bombs), and reads YAML 1.2 floats
+    such as ``1e-3``, ``1E+5``, ``-.5`` (YAML 1.1 takes them for strings)."""
+
+    def compose_node(self, parent, index):
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            raise _AliasError("alias", "*" + str(event.anchor), event.start_mark)
+        if getattr(event, "anchor", None) is not None:
+            raise _AliasError("anchor", "&" + str(event.anchor), event.start_mark)
+        return super().compose_node(parent, index)
 
     def construct_mapping(self, node, deep=False):
         seen = set()
@@ -358,6 +444,15 @@ class _UniqueKeyLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+# YAML 1.2 core-schema floats that YAML 1.1 misses: no dot (1e-3), unsigned exponent
+# (1.5e3), sign before a leading dot (-.5). Integers stay integers (a dot or exponent is needed).
+_UniqueKeyLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:(?:[0-9]+\.[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?|[0-9]+[eE][-+]?[0-9]+)$"),
+    list("-+0123456789."),
+)
+
+
 def default_config_path() -> pathlib.Path:
     """Path of the shipped reference config (``hevjax/data/configs/scenic.yaml``)."""
     return data_path("configs", "scenic.yaml")
@@ -369,6 +464,12 @@ def _read_yaml(path: pathlib.Path) -> Any:
     try:
         text = path.read_text(encoding="utf-8")
         raw = yaml.load(text, Loader=_UniqueKeyLoader)
+    except _AliasError as exc:
+        m = exc.mark
+        raise ValueError(
+            f"{path}: line {m.line + 1}, column {m.column + 1}: YAML {exc.what} {exc.name}: "
+            f"anchors and aliases are not allowed in config files; write the values out"
+        ) from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
         raise ValueError(f"{path}: cannot parse config as YAML: {exc}") from exc
     if not isinstance(raw, Mapping):
@@ -399,7 +500,8 @@ def load_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) ->
     (:func:`default_config_path`).  Relative map paths in a YAML file are taken
     relative to that file's folder; in a dict, relative to the working directory.
     Raises ``ValueError`` naming the offending dotted key, its value and what is
-    allowed.
+    allowed; issues a :class:`PlausibilityWarning` for a mass, power or battery
+    capacity far outside a passenger car's (errors inside :func:`plausibility_errors`).
     """
     raw, label, base_dir = _read_source(source, default_config_path, "load_config")
 
@@ -416,6 +518,7 @@ def load_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) ->
         raise ValueError(f"name = {name!r}: must be a non-empty string")
     sections = {s: _section(s, raw[s], base_dir) for s in _SCHEMA}
     _cross_checks(raw)
+    _plausibility_checks(raw, label)
     return VehicleSpec(name=name, **sections, source=label)
 
 

@@ -88,10 +88,22 @@ def admissible(status, full, impossible) -> jax.Array:
     return (status == 0) | (impossible & (status == _UNMET) & full)
 
 
+def least_unmet(results, allowed=None) -> jax.Array:
+    """Index of the candidate leaving the least wheel torque unmet (ties: the least fuel, then the
+    lowest index), among ``allowed`` when any is: the fallback when no candidate is admissible.
+    The step keeps every candidate inside the SOC window, so the fallback does too."""
+    unmet = results.unmet_torque
+    pool = jnp.ones(unmet.shape, bool) if allowed is None else jnp.where(allowed.any(), allowed, True)
+    best = jnp.min(jnp.where(pool, unmet, jnp.inf))
+    tie = pool & (unmet <= best + 1e-9 * jnp.maximum(1.0, best))
+    return jnp.argmin(jnp.where(tie, results.fuel, jnp.inf))
+
+
 def constrained_minimum(params, state, demand, n_torques, score, constraint: EngineConstraint) -> Control:
     """The admissible candidate of :func:`hevjax.engine_candidates` with the lowest ``score(results,
     controls)`` among those the constraint allows; if the constraint leaves none, among all
-    admissible ones (the rule gives way); engine off when none is admissible."""
+    admissible ones (the rule gives way); when none is admissible, :func:`least_unmet` (within the
+    constraint when it allows any)."""
     controls = engine_candidates(params, demand, n_torques)
     r = evaluate_candidates(params, state, controls, demand)
     full = full_torque_candidates(n_torques)
@@ -101,7 +113,8 @@ def constrained_minimum(params, state, demand, n_torques, score, constraint: Eng
     s = score(r, controls)
     scored = use & (s < jnp.inf)  # an infinite score excludes a candidate while others remain
     use = jnp.where(scored.any(), scored, use)
-    i = jnp.where(use.any(), jnp.argmin(jnp.where(use, s, jnp.inf)), 0)
+    fallback = least_unmet(r, constraint.allows(controls.engine_on, controls.engine_torque))
+    i = jnp.where(use.any(), jnp.argmin(jnp.where(use, s, jnp.inf)), fallback)
     return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
 
 
@@ -133,7 +146,7 @@ def feasible_control(params, state, demand, wanted: Control, constraint: EngineC
     the constraint applied to ``wanted`` (engine forced on without a wanted torque: the torque
     that meets the demand with the engine alone; capped), if admissible at the actual state;
     else the admissible candidate of :func:`hevjax.engine_candidates` (``n_torques``) nearest to
-    it within the constraint (same engine state first; engine off if nothing is admissible)."""
+    it within the constraint (same engine state first; the least unmet demand if nothing is admissible)."""
     on = jnp.where(constraint.force == FREE, wanted.engine_on, constraint.force == ON)
     torque = jnp.where(on, jnp.minimum(jnp.where(wanted.engine_on, wanted.engine_torque,
                                                  engine_torque_for_demand(params, demand)),

@@ -10,18 +10,25 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import difflib
+import io
 import math
 import os
 from importlib import resources
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._config import warn_implausible
+
 _SPEED_COLUMNS = {"speed_kmh": 3.6, "speed_ms": 1.0}  # divisor to m/s
 _SLOPE_COLUMNS = {"slope_rad": None, "grade_pct": "grade"}
 MAX_ACCELERATION = 10.0  # m/s^2, beyond which a trace is taken for a data error
+MAX_GRADE = 0.45  # -, 45 % grade: steeper road slopes issue a PlausibilityWarning
+MAX_SLOPE = math.atan(MAX_GRADE)  # rad
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,23 +64,49 @@ def shipped_cycles() -> list[str]:
     return sorted(p.name[:-4] for p in _cycle_dir().iterdir() if p.name.endswith(".csv"))
 
 
+def _read_rows(path: str) -> list[list[str]]:
+    """CSV rows of a UTF-8 text file (a BOM is allowed), trailing blank lines dropped."""
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError as err:
+        raise ValueError(f"cycle file {path!r} cannot be read: {err.strerror}") from None
+    bom = 3 if data.startswith(b"\xef\xbb\xbf") else 0
+    try:
+        text = data[bom:].decode("utf-8")
+    except UnicodeDecodeError as err:
+        at = bom + err.start
+        line = data[:at].count(b"\n") + 1
+        raise ValueError(f"cycle file {path!r} is not a text CSV file: it cannot be decoded as UTF-8 (byte "
+                         f"0x{data[at]:02x} at line {line}, offset {at}); allowed: a UTF-8 text CSV file") from None
+    if "\0" in text:
+        raise ValueError(f"cycle file {path!r} is not a text CSV file: it holds NUL bytes; "
+                         "allowed: a UTF-8 text CSV file")
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as err:
+        raise ValueError(f"cycle file {path!r} is not a readable CSV file: {err}") from None
+    while rows and not any(f.strip() for f in rows[-1]):
+        rows.pop()
+    return rows
+
+
 def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step: float = 1.0,
                    resample: bool = False) -> Cycle:
     """Load a cycle CSV: ``time_s`` and ``speed_kmh`` or ``speed_ms``, optional ``slope_rad`` or ``grade_pct``.
 
-    Raises ``ValueError`` naming the file, the row and the value for: a missing or
-    unknown column set, fewer than 2 samples, a non-finite value, negative speed,
-    an acceleration beyond +-``MAX_ACCELERATION`` m/s^2, or a time column that is
-    not increasing in uniform steps of ``time_step``. With ``resample=True`` an
-    increasing but non-uniform time column is linearly resampled to ``time_step``.
+    Raises ``ValueError`` naming the file, the row and the value for: a file that is
+    not UTF-8 text, a missing or unknown column set, fewer than 2 samples, a blank
+    line before the end, a non-finite value, negative speed, an acceleration beyond
+    +-``MAX_ACCELERATION`` m/s^2, or a time column that is not increasing in uniform
+    steps of ``time_step`` s. With ``resample=True`` an increasing but non-uniform
+    time column is linearly resampled to ``time_step``. A slope beyond +-45 % grade
+    (``MAX_SLOPE`` rad) issues a :class:`PlausibilityWarning`. Trailing blank lines
+    are ignored.
     """
     path = os.fspath(path)
     name = name or os.path.splitext(os.path.basename(path))[0]
-    try:
-        with open(path, newline="") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as err:
-        raise ValueError(f"cycle file {path!r} cannot be read: {err.strerror}") from None
+    rows = _read_rows(path)
     if not rows:
         raise ValueError(f"cycle file {path!r} is empty; allowed: a header and at least 2 samples")
     header = [h.strip() for h in rows[0]]
@@ -88,6 +121,9 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
         raise ValueError(f"cycle file {path!r}: {len(data)} samples; allowed: at least 2")
     values = np.empty((len(data), len(header)))
     for r, row in enumerate(data):
+        if not any(f.strip() for f in row):
+            raise ValueError(f"cycle file {path!r} row {r + 1}: blank line; allowed: blank lines only "
+                             "at the end of the file")
         if len(row) != len(header):
             raise ValueError(f"cycle file {path!r} row {r + 1}: {len(row)} fields; allowed: {len(header)}")
         for c, text in enumerate(row):
@@ -116,7 +152,8 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
     if bad.size:
         r = bad[0] + 2
         raise ValueError(f"cycle file {path!r} row {r}: time_s {time[r - 1]:g} after {time[r - 2]:g}; "
-                         f"allowed: increasing in uniform steps of {time_step:g} s (or resample=True)")
+                         f"allowed: increasing in uniform steps of {time_step:g} s; to interpolate onto "
+                         f"{time_step:g} s steps, pass resample=True (CLI: --resample)")
     speed = values[:, header.index(speed_cols[0])] / _SPEED_COLUMNS[speed_cols[0]]
     neg = np.flatnonzero(speed < 0)
     if neg.size:
@@ -129,11 +166,58 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
         raise ValueError(f"cycle file {path!r} row {r}: acceleration {accel[fast[0]]:.3g} m/s^2; "
                          f"allowed: within +-{MAX_ACCELERATION:g} m/s^2")
     if slope_cols:
-        s = values[:, header.index(slope_cols[0])]
-        slope = np.arctan(s / 100.0) if slope_cols[0] == "grade_pct" else s
+        col = slope_cols[0]
+        s = values[:, header.index(col)]
+        slope = np.arctan(s / 100.0) if col == "grade_pct" else s
+        steep = np.flatnonzero(np.abs(slope) > MAX_SLOPE * (1 + 1e-12))
+        if steep.size:
+            r, x = steep[0], s[steep[0]]
+            shown = f"{x:g} % grade" if col == "grade_pct" else f"{x:g} rad ({math.degrees(x):.3g} deg)"
+            warn_implausible(f"cycle file {path!r} row {r + 1} column {col}: {shown} "
+                             f"({steep.size} sample(s) beyond the range); implausible for a road; plausible: "
+                             f"within +-{MAX_SLOPE:.4f} rad (+-{math.degrees(MAX_SLOPE):.1f} deg, "
+                             f"+-{100 * MAX_GRADE:g} % grade)")
     else:
         slope = np.zeros_like(speed)
     return Cycle(name=name, speed=speed, slope=slope, time_step=time_step)
+
+
+def resample_cycle(cycle: Cycle, time_step: float) -> Cycle:
+    """``cycle`` linearly interpolated (speed and slope) onto steps of ``time_step`` s; name kept.
+
+    The duration is kept when it is a multiple of ``time_step``; otherwise it is
+    rounded up to the next multiple, holding the last sample.
+    """
+    time_step = float(time_step)
+    if not (math.isfinite(time_step) and time_step > 0):
+        raise ValueError(f"resample_cycle: time_step = {time_step!r} s; allowed: a finite number > 0")
+    if abs(time_step - cycle.time_step) <= 1e-9 * cycle.time_step:
+        return dataclasses.replace(cycle, speed=cycle.speed.copy(), slope=cycle.slope.copy())
+    old = cycle.time_step * np.arange(cycle.speed.shape[0])
+    n = max(1, math.ceil(cycle.duration / time_step - 1e-9))
+    grid = time_step * np.arange(n + 1)
+    return Cycle(name=cycle.name, speed=np.interp(grid, old, cycle.speed),
+                 slope=np.interp(grid, old, cycle.slope), time_step=time_step)
+
+
+def check_time_step(cycles: "Cycle | list[Cycle]", time_step) -> None:
+    """Raise ``ValueError`` unless every cycle is sampled every ``time_step`` s.
+
+    ``time_step``: seconds, or anything with a ``time_step`` attribute (e.g.
+    :class:`VehicleParams`, whose step comes from the config's ``simulation.time_step_s``).
+    Skipped when the step is traced (inside ``jit``).
+    """
+    step = getattr(time_step, "time_step", time_step)
+    if isinstance(step, jax.core.Tracer):
+        return
+    steps = np.unique(np.asarray(step, dtype=float))
+    for cycle in [cycles] if isinstance(cycles, Cycle) else cycles:
+        for s in steps:
+            if abs(cycle.time_step - s) > 1e-6 * s:
+                raise ValueError(
+                    f"cycle {cycle.name!r} is sampled every {cycle.time_step:g} s but the vehicle's time step "
+                    f"is {s:g} s (simulation.time_step_s); resample the cycle (resample_cycle / CLI "
+                    f"--resample) or change the vehicle's simulation.time_step_s")
 
 
 RANDOM100 = "random100"
@@ -170,7 +254,7 @@ def reference_cycles() -> list[Cycle]:
 
 
 def load_cycle(name_or_path: "str | os.PathLike") -> Cycle:
-    """A shipped cycle by name, or a CSV file by path."""
+    """A shipped cycle by name, or a CSV file by path (an unknown name: ``ValueError`` suggesting close names)."""
     text = os.fspath(name_or_path)
     if text in shipped_cycles():
         with resources.as_file(_cycle_dir() / f"{text}.csv") as p:
@@ -180,8 +264,20 @@ def load_cycle(name_or_path: "str | os.PathLike") -> Cycle:
             return load_cycle_csv(p, name=text)
     if os.path.exists(text):
         return load_cycle_csv(text)
-    raise ValueError(f"cycle {text!r} is neither a shipped cycle nor an existing CSV file; "
+    close = _close_names(text)
+    hint = f"did you mean {', '.join(close)}? " if close else ""
+    raise ValueError(f"cycle {text!r} is neither a shipped cycle nor an existing CSV file; {hint}"
                      f"shipped: {', '.join(shipped_cycles())}, {RANDOM100} (the set) or its members")
+
+
+def _close_names(text: str, n: int = 3) -> list[str]:
+    """Up to ``n`` shipped cycle names (and random100 members) close to ``text``."""
+    names = shipped_cycles() + [RANDOM100] + random100_names()
+    lower = {x.lower(): x for x in names}
+    key = os.path.splitext(os.path.basename(text))[0].lower()
+    hits = [x for x in shipped_cycles() if len(key) >= 3 and key in x.lower()]
+    hits += [lower[x] for x in difflib.get_close_matches(key, list(lower), n=n, cutoff=0.5)]
+    return list(dict.fromkeys(hits))[:n]
 
 
 def load_cycles(spec: "str | list") -> list[Cycle]:

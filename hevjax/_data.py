@@ -111,6 +111,8 @@ def _read_columns(path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
             rows = [r for r in csv.reader(fh) if any(c.strip() for c in r)]
     except OSError as exc:
         raise ValueError(f"{path}: cannot read map file ({exc})") from exc
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"{path}: not a text CSV file (cannot be decoded as UTF-8 CSV: {exc})") from None
     if not rows:
         raise ValueError(f"{path}: empty file; expected a header with columns {', '.join(columns)}")
     header = [h.strip() for h in rows[0]]
@@ -235,7 +237,7 @@ def read_battery_table(path) -> dict[str, np.ndarray]:
     try:
         with open(path, newline="", encoding="utf-8") as fh:
             header = [h.strip() for h in next(csv.reader(fh), [])]
-    except (OSError, UnicodeDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ValueError(f"{path}: cannot read map file ({exc})") from exc
     is_rc = all(c in header for c in rc) and not any(c in header for c in rint)
     cols = ("soc", "voc_V_per_module") + (rc if is_rc else rint)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 
@@ -31,9 +32,45 @@ def write_atomic_bytes(path: "str | os.PathLike", data: bytes) -> None:
         raise
 
 
+def strict_json(data):
+    """``data`` with every non-finite float (NaN, +-inf) replaced by ``None``: strict JSON (RFC 8259).
+
+    Where hevjax knows why a figure is undefined it says so next to it (``undefined`` dicts);
+    this is the last guard, so that no ``NaN``/``Infinity`` token ever reaches a file."""
+    if isinstance(data, dict):
+        return {k: strict_json(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [strict_json(v) for v in data]
+    if isinstance(data, float) and not math.isfinite(data):
+        return None
+    if hasattr(data, "dtype") and hasattr(data, "tolist"):  # NumPy scalars and arrays
+        return strict_json(data.tolist())
+    return data
+
+
+def check_writable(path: "str | os.PathLike | None", what: str, folder: bool = False) -> None:
+    """Raise ``ValueError`` before any work when ``path`` cannot be written: a file target that
+    is a folder (or a folder target that is a file), or a location without write permission.
+    ``None`` and ``-`` (standard output) pass. Missing parent folders are fine if they can be made."""
+    if path is None or os.fspath(path) == "-":
+        return
+    p = os.path.abspath(os.fspath(path))
+    if not folder and os.path.isdir(p):
+        raise ValueError(f"{what} {os.fspath(path)!r} is a folder; allowed: a file path")
+    if folder and os.path.exists(p) and not os.path.isdir(p):
+        raise ValueError(f"{what} {os.fspath(path)!r} is a file; allowed: a folder path")
+    probe = p if folder else os.path.dirname(p)  # files are written through a temporary file beside them
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe):
+        raise ValueError(f"{what} {os.fspath(path)!r}: {probe!r} is a file, so the folder cannot be made")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {os.fspath(path)!r} is not writable (no write permission on {probe!r})")
+
+
 def write_json(path: "str | os.PathLike", data) -> None:
-    """JSON to ``path`` atomically; ``-`` prints to standard output."""
-    text = json.dumps(data, indent=2, sort_keys=False) + "\n"
+    """Strict JSON (:func:`strict_json`) to ``path`` atomically; ``-`` prints to standard output."""
+    text = json.dumps(strict_json(data), indent=2, sort_keys=False, allow_nan=False) + "\n"
     if os.fspath(path) == "-":
         print(text, end="")
     else:

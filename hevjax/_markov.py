@@ -29,7 +29,6 @@ The model is one ``eqx.Module`` of arrays, saved and loaded with its grids
 from __future__ import annotations
 
 import dataclasses
-import io
 import math
 import os
 
@@ -39,7 +38,7 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._io import write_atomic_bytes
+from ._artefact import FLOAT, INT, Field, increasing, load_npz, save_npz, within
 
 KMH = 1 / 3.6
 
@@ -174,28 +173,48 @@ def fit_driver_model(cycles, speed_grid=None, acceleration_grid=None, *, min_cou
 
 
 
+DRIVER_MODEL_FORMAT = "hevjax.DriverModel/2"  # /2: a content checksum
+
+
 def save_driver_model(model: DriverModel, path: "str | os.PathLike") -> None:
-    """Save to ``.npz`` (atomically): every array of the model with its grids."""
-    arrays = {f.name: np.asarray(getattr(model, f.name)) for f in dataclasses.fields(model)}
-    buf = io.BytesIO()
-    np.savez(buf, __format__=np.asarray("hevjax.DriverModel/1"), **arrays)
-    write_atomic_bytes(path, buf.getvalue())
+    """Save to ``.npz`` (atomically, with a content checksum: :func:`hevjax._artefact.save_npz`):
+    every array of the model with its grids."""
+    save_npz(path, DRIVER_MODEL_FORMAT, {f.name: getattr(model, f.name) for f in dataclasses.fields(model)})
+
+
+def _spans_zero(a) -> str | None:
+    return None if a[0] < 0 < a[-1] else f"spanning [{a[0]}, {a[-1]}], expected a grid around 0"
+
+
+_PROBABILITY = within(0.0, 1.0)
+DRIVER_MODEL_SCHEMA = {  # what load_driver_model checks, in this order (the arrays of DriverModel)
+    "speed": Field(FLOAT, ("nv",), finite=True, check=increasing),
+    "acceleration": Field(FLOAT, ("na",), finite=True, check=lambda a: increasing(a) or _spans_zero(a)),
+    "mean": Field(FLOAT, ("nv", "na"), finite=True),
+    "std": Field(FLOAT, ("nv", "na"), finite=True, check=within(0.0, open_lo=True)),
+    "hold_probability": Field(FLOAT, ("nv", "na"), check=_PROBABILITY),
+    "count": Field(INT, ("nv", "na"), check=within(0)),
+    "fallback_radius": Field(INT, ("nv", "na"), check=within(0)),
+    "key_off_probability": Field(FLOAT, (), check=_PROBABILITY),
+    "take_off_probability": Field(FLOAT, (), check=_PROBABILITY),
+    "launch_log_mean": Field(FLOAT, (), finite=True),
+    "launch_log_std": Field(FLOAT, (), finite=True, check=within(0.0, open_lo=True)),
+    "time_step": Field(FLOAT, (), finite=True, check=within(0.0, open_lo=True)),
+}
 
 
 def load_driver_model(path: "str | os.PathLike") -> DriverModel:
-    """Load a model written by :func:`save_driver_model`."""
-    try:
-        data = np.load(os.fspath(path), allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"driver model {os.fspath(path)!r} cannot be read: {err}") from None
-    with data:
-        if "__format__" not in data or str(data["__format__"]) != "hevjax.DriverModel/1":
-            raise ValueError(f"driver model {os.fspath(path)!r}: not a hevjax driver-model file")
-        names = [f.name for f in dataclasses.fields(DriverModel)]
-        missing = [n for n in names if n not in data]
-        if missing:
-            raise ValueError(f"driver model {os.fspath(path)!r}: missing arrays {missing}")
-        return DriverModel(**{n: jnp.asarray(data[n]) for n in names})
+    """Load a model written by :func:`save_driver_model`.
+
+    Verified first (``ValueError`` naming the file and the problem, see
+    :mod:`hevjax._artefact`): the file reads, its format is :data:`DRIVER_MODEL_FORMAT`, its
+    checksum matches, and every array of :data:`DRIVER_MODEL_SCHEMA` is present with its dtype
+    and a shape ``(len(speed), len(acceleration))``: the grids strictly increasing (the
+    accelerations around 0), means finite, standard deviations, the launch spread and the time
+    step finite and ``> 0``, counts and radii ``>= 0``, probabilities in ``[0, 1]``."""
+    f = load_npz(path, "driver model", DRIVER_MODEL_FORMAT, DRIVER_MODEL_SCHEMA,
+                 remedy="fit the model again (hevjax cycles model)")
+    return DriverModel(**{name: jnp.asarray(f[name]) for name in DRIVER_MODEL_SCHEMA})
 
 
 def describe(model: DriverModel) -> dict:

@@ -50,8 +50,8 @@ __all__ = ["admissible", "demand_impossible"]  # re-exported from hevjax._contro
 
 def _minimise(params, state, demand, n_torques, score, constraint=None) -> Control:
     """The admissible candidate of :func:`hevjax.engine_candidates` with the lowest
-    ``score(results, controls)`` (within ``constraint`` when given); engine off when none is
-    admissible."""
+    ``score(results, controls)`` (within ``constraint`` when given); the least unmet demand when
+    none is admissible (:func:`hevjax._control.least_unmet`)."""
     constraint = EngineConstraint.free() if constraint is None else constraint
     return constrained_minimum(params, state, demand, n_torques, score, constraint)
 
@@ -126,6 +126,9 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
     ``reachable``: the target lies between the final SOCs at the two ends of
     ``costate_range``; ``converged``: the final SOC is within ``soc_tolerance``.
     """
+    from ._cycles import check_time_step
+
+    check_time_step(cycles, params)
     target = float(params.soc_target)
     n = len(cycles)
     lam = np.zeros(n)
@@ -224,6 +227,9 @@ def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 
     more on a grid twice as fine (the strict boundary's conservatism shrinks with the
     cell); ``soc_points`` says which grid each cycle was solved on, and cycles still
     without a feasible path stay ``feasible=False``."""
+    from ._cycles import check_time_step
+
+    check_time_step(cycles, params)
     if soc_tolerance is None:
         soc_tolerance = 0.005
     n = len(cycles)
@@ -241,7 +247,14 @@ def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 
 
 
 def _dp_into(out, params, cycles, which, n_soc, n_torques, soc_tolerance, event_cost, bucket_steps, chunk, progress):
+    from ._limits import check_memory, dp_memory_bytes
+
     b = params.battery
+    longest = max(cycles[i].n_steps for i in which)
+    states = n_soc * (1 if event_cost is None else 2)
+    check_memory(dp_memory_bytes(min(chunk, len(which)), longest, states, candidate_count(n_torques)),
+                 f"the DP of {min(chunk, len(which))} cycle(s) of up to {longest} steps on {states} states with "
+                 f"{candidate_count(n_torques)} controls", "use fewer SOC points or torques, or a smaller chunk")
     soc_grid = jnp.linspace(b.soc_min, b.soc_max, n_soc)
     subset = [cycles[i] for i in which]
     for idx_local, batch in length_buckets(subset, bucket_steps):

@@ -18,6 +18,11 @@ Conventions (MODEL.md section 2; thesis 1.2):
 * Given the engine torque the motor takes the rest of the wheel torque; the
   brakes take only what the motor cannot absorb, or all of a braking demand when
   the battery cannot accept the regenerated power (``regen_curtailed``).
+* The SOC window ``[soc_min, soc_max]`` is a physical limit: from a state inside it
+  no control leaves it. A discharge that would go below it is not given (motor torque
+  0, ``SOC_LOW``: the wheel torque the engine does not supply is unmet); charging by
+  the engine beyond it is cut (``SOC_HIGH``: the excess engine torque goes to the
+  brakes); regeneration beyond it goes to the brakes, as ``regen_curtailed``.
 
 Core functions are written for one state and one control; batch them with
 ``jax.vmap`` (see :func:`evaluate_candidates`).
@@ -40,8 +45,8 @@ class Status:
     DEMAND_UNMET = 1  # engine + motor at their limits cannot deliver the wheel torque
     BRAKE_LIMIT = 2  # braking beyond regeneration plus the mechanical brake limit
     BATTERY_POWER = 4  # electric power beyond the pack's limit (negative discriminant)
-    SOC_LOW = 8  # next SOC below the window
-    SOC_HIGH = 16  # next SOC above the window
+    SOC_LOW = 8  # the motor's discharge would leave the SOC window: the motor was cut (gives nothing)
+    SOC_HIGH = 16  # the engine's charging would leave the SOC window: the generator was cut
     ENGINE_OVERSPEED = 32  # geared engine speed above the maximum
     MOTOR_OVERSPEED = 64  # motor speed above the top of its map
     NEUTRAL_TORQUE = 128  # engine torque asked while no gear is engaged
@@ -98,6 +103,7 @@ class StepResult(eqx.Module):
     status: Int[Array, ""]  # Status bits, 0 = feasible
     engine_saturated: Bool[Array, ""]  # requested engine torque was cut to the full-load curve
     regen_curtailed: Bool[Array, ""]  # braking demand sent to the brakes: battery could not accept it
+    unmet_torque: Float[Array, ""]  # wheel torque not delivered, N m (>= 0; > 0 only with DEMAND_UNMET)
 
     @property
     def feasible(self) -> Bool[Array, ""]:
@@ -243,31 +249,36 @@ def step(params: VehicleParams, state: PowertrainState, control: Control, demand
     needed = jnp.where(rest >= 0, rest / (motor_ratio * motor_eff), rest * motor_eff / motor_ratio)
     t_min_m, t_max_m = motor_torque_limits(params, motor_speed)
     motor_torque = jnp.clip(needed, t_min_m, t_max_m)
+
+    # battery (thesis 1.24-1.28); the SOC window is a physical limit of the pack
+    motor_power = motor_electric_power(params, motor_speed, motor_torque)
+    current, power_ok = battery_current(ba, state.soc, motor_power)
+    soc_next = state.soc - soc_derivative_current(ba, current) * dt / ba.capacity
+    generating = motor_torque < 0
+    # braking the battery cannot take goes to the brakes (admissible)
+    curtail = (wheel_torque < 0) & generating & (~power_ok | (soc_next > ba.soc_max))
+    # charging by the engine beyond the window: the generator is cut, the excess goes to the brakes
+    overcharge = (wheel_torque >= 0) & generating & (soc_next > ba.soc_max)
+    # discharging beyond the window: the motor gives nothing, the rest is unmet unless the engine meets it
+    starved = (motor_power > 0) & (soc_next < ba.soc_min)
+    cut = curtail | overcharge | starved
+    motor_torque = jnp.where(cut, 0.0, motor_torque)
+    motor_power = jnp.where(cut, 0.0, motor_power)
+    current = jnp.where(cut, 0.0, current)
+    soc_next = jnp.where(cut, state.soc, soc_next)
+    power_ok = power_ok | curtail
     motor_at_wheel = jnp.where(motor_torque >= 0, motor_torque * motor_ratio * motor_eff,
                                motor_torque * motor_ratio / motor_eff)
     shortfall = rest - motor_at_wheel
     unmet = shortfall > 1e-6 * jnp.maximum(1.0, jnp.abs(wheel_torque))
     brake = jnp.minimum(shortfall, 0.0)
 
-    # battery (thesis 1.24-1.28)
-    motor_power = motor_electric_power(params, motor_speed, motor_torque)
-    current, power_ok = battery_current(ba, state.soc, motor_power)
-    soc_next = state.soc - soc_derivative_current(ba, current) * dt / ba.capacity
-    # braking the battery cannot take goes to the brakes
-    curtail = (wheel_torque < 0) & (motor_torque < 0) & (~power_ok | (soc_next > ba.soc_max))
-    motor_torque = jnp.where(curtail, 0.0, motor_torque)
-    motor_power = jnp.where(curtail, 0.0, motor_power)
-    current = jnp.where(curtail, 0.0, current)
-    soc_next = jnp.where(curtail, state.soc, soc_next)
-    power_ok = power_ok | curtail
-    brake = jnp.where(curtail, rest, brake)
-
     S = Status
     status = (jnp.where(unmet, S.DEMAND_UNMET, 0)
               | jnp.where(brake < params.chassis.brake_torque_limit, S.BRAKE_LIMIT, 0)
               | jnp.where(power_ok, 0, S.BATTERY_POWER)
-              | jnp.where(soc_next < ba.soc_min, S.SOC_LOW, 0)
-              | jnp.where(soc_next > ba.soc_max, S.SOC_HIGH, 0)
+              | jnp.where(starved | (soc_next < ba.soc_min), S.SOC_LOW, 0)
+              | jnp.where(overcharge | (soc_next > ba.soc_max), S.SOC_HIGH, 0)
               | jnp.where(running & (geared_speed > en.max_speed), S.ENGINE_OVERSPEED, 0)
               | jnp.where(motor_speed > mo.max_speed, S.MOTOR_OVERSPEED, 0)
               | jnp.where(idle & (requested > 0), S.NEUTRAL_TORQUE, 0))
@@ -277,7 +288,8 @@ def step(params: VehicleParams, state: PowertrainState, control: Control, demand
                       motor_speed=motor_speed, brake_torque=brake, motor_power=motor_power,
                       battery_current=current, open_circuit_voltage=open_circuit_voltage(ba, state.soc),
                       soc=soc_next, engine_on=on, status=status.astype(jnp.int32),
-                      engine_saturated=saturated, regen_curtailed=curtail)
+                      engine_saturated=saturated, regen_curtailed=curtail,
+                      unmet_torque=jnp.where(unmet, shortfall, 0.0))
 
 
 def evaluate_candidates(params: VehicleParams, state: PowertrainState, controls: Control, demand: Demand) -> StepResult:

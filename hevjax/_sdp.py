@@ -31,9 +31,9 @@ its least-violating one (the smallest SOC overshoot), and such states are counte
 from __future__ import annotations
 
 import hashlib
-import io
 import math
 import os
+import warnings
 
 import equinox as eqx
 import jax
@@ -42,11 +42,13 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._artefact import (BOOL, FLOAT, INT, STR, ArtefactError, CacheWarning, Field, increasing, load_npz, one_of,
+                        save_npz, warn_invalid_cache, within)
 from ._control import AbstractController, EngineConstraint, admissible, feasible_control
-from ._io import write_atomic_bytes
+from ._limits import check_memory, sdp_memory_bytes
 from ._markov import DriverModel
 from ._optimal import _UNMET
-from ._policy_iteration import AbstractMDP, PISolution, policy_iteration
+from ._policy_iteration import AbstractMDP, PIResult, PISolution, policy_iteration
 from ._powertrain import (
     Control,
     Demand,
@@ -58,7 +60,7 @@ from ._powertrain import (
     step,
 )
 
-MAP_FORMAT = "hevjax.SDPMap/2"  # /2: the candidates include the exact-demand torque
+MAP_FORMAT = "hevjax.SDPMap/3"  # /2: the candidates include the exact-demand torque; /3: a content checksum
 SDP_GMRES_RESTART = 40  # Krylov dimension of one GMRES cycle in a policy evaluation
 SDP_GMRES_CYCLES = 6  # GMRES cycles at most per evaluation
 
@@ -390,13 +392,16 @@ def _map_from_solution(params, model, grid, tables, sol: PISolution, alpha, beta
 
 def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = None, *, alpha=10.0, beta=5e-4,
               n_torques: int = 21, max_iterations: int = 40, tolerance: float = 1e-6, batch_mode: str = "sequential",
-              progress=None):
+              progress=None, memory_limit_gb: float | None = None):
     """Solve the SDP for one ``(alpha, beta)`` or a batch of them (1-D sequences, broadcast).
 
     The stage tables and the driver chain are built once; policy iteration is compiled
     once (alpha and beta are traced). A batch runs ``"sequential"``-ly, each solve
     warm-started from the previous policy (fastest on a CPU), or as one ``"vmap"``-ed call.
     ``tolerance``: the cost improvement (kg) at which policy iteration stops.
+
+    Before anything is allocated the memory the grid needs is estimated and checked against
+    ``memory_limit_gb`` (default ``$HEVJAX_MEMORY_LIMIT_GB`` or 8 GiB; :mod:`hevjax._limits`).
 
     Returns ``(maps, info)``: an :class:`SDPMap` (a list for a batch); ``info`` holds
     ``build_s``, ``solve_s`` (compilation included), ``states``, ``controls``, ``fallback_states``.
@@ -416,6 +421,10 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
     for name, arr in (("alpha", a_arr), ("beta", b_arr)):
         if not np.all(np.isfinite(arr)) or np.any(arr < 0):
             raise ValueError(f"{name} {arr.tolist()!r}; allowed: finite numbers >= 0 (kg)")
+    nx, nv, na = (int(z.shape[0]) for z in (grid.soc, grid.speed, grid.acceleration))
+    check_memory(sdp_memory_bytes(nx, nv, na, candidate_count(n_torques)),
+                 f"the SDP on a {nx} x {nv} x {na} x 2 grid with {candidate_count(n_torques)} controls",
+                 "use fewer SOC points, coarser speed or acceleration steps or fewer torques", memory_limit_gb)
     t0 = time.perf_counter()
     mdp = jax.jit(build_sdp, static_argnames="n_torques")(params, model, grid, n_torques=n_torques)
     tables = mdp.tables
@@ -454,31 +463,53 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
 
 
 def save_sdp_map(sdp_map: SDPMap, path: "str | os.PathLike") -> None:
-    """Write the map (``.npz``, atomically) with its grids, alpha, beta and fingerprints."""
+    """Write the map (``.npz``, atomically, with a content checksum: :func:`hevjax._artefact.save_npz`)
+    with its grids, alpha, beta and fingerprints."""
     arrays = dict(soc=sdp_map.grid.soc, speed=sdp_map.grid.speed, acceleration=sdp_map.grid.acceleration,
                   engine_on=sdp_map.engine_on, engine_torque=sdp_map.engine_torque, cost_to_go=sdp_map.cost_to_go,
                   fallback=sdp_map.fallback, alpha=sdp_map.alpha, beta=sdp_map.beta, result=sdp_map.result,
-                  iterations=sdp_map.iterations, improvement_history=sdp_map.improvement_history)
-    buf = io.BytesIO()
-    np.savez(buf, __format__=np.asarray(MAP_FORMAT), n_torques=np.asarray(sdp_map.n_torques),
-             vehicle_fingerprint=np.asarray(sdp_map.vehicle_fingerprint),
-             model_fingerprint=np.asarray(sdp_map.model_fingerprint),
-             **{k: np.asarray(v) for k, v in arrays.items()})
-    write_atomic_bytes(path, buf.getvalue())
+                  iterations=sdp_map.iterations, improvement_history=sdp_map.improvement_history,
+                  n_torques=sdp_map.n_torques, vehicle_fingerprint=sdp_map.vehicle_fingerprint,
+                  model_fingerprint=sdp_map.model_fingerprint)
+    save_npz(path, MAP_FORMAT, arrays)
+
+
+_STATE = ("nx", "nv", "na", 2)
+MAP_SCHEMA = {  # what load_sdp_map checks, in this order (the arrays of SDPMap)
+    "soc": Field(FLOAT, ("nx",), finite=True, check=increasing),
+    "speed": Field(FLOAT, ("nv",), finite=True, check=increasing),
+    "acceleration": Field(FLOAT, ("na",), finite=True, check=increasing),
+    "engine_on": Field(BOOL, _STATE),
+    "engine_torque": Field(FLOAT, _STATE, finite=True, check=within(0.0)),
+    "cost_to_go": Field(FLOAT, _STATE),  # finite unless result is NOT_FINITE: checked in load_sdp_map
+    "fallback": Field(BOOL, _STATE[:3]),
+    "alpha": Field(FLOAT, (), finite=True, check=within(0.0)),
+    "beta": Field(FLOAT, (), finite=True, check=within(0.0)),
+    "result": Field(INT, (), check=one_of(*(int(r) for r in PIResult))),
+    "iterations": Field(INT, (), check=within(0)),
+    "improvement_history": Field(FLOAT, ("max_iterations",)),  # nan past the iterations
+    "n_torques": Field(INT, (), check=within(1)),
+    "vehicle_fingerprint": Field(STR),
+    "model_fingerprint": Field(STR),
+}
 
 
 def load_sdp_map(path: "str | os.PathLike", params=None, model: DriverModel | None = None) -> SDPMap:
     """Read a map written by :func:`save_sdp_map`; with ``params`` (and ``model``) it must have
-    been solved for them (``ValueError`` otherwise)."""
+    been solved for them (``ValueError`` otherwise).
+
+    Verified first (``ValueError`` naming the file and the problem, see
+    :mod:`hevjax._artefact`): the file reads, its format is :data:`MAP_FORMAT` (older maps:
+    re-solve), its checksum matches, and every array of :data:`MAP_SCHEMA` is present with its
+    dtype and a shape consistent with the grids (``(len(soc), len(speed), len(acceleration), 2)``),
+    the grids strictly increasing, the torques finite and ``>= 0``, and the cost-to-go finite
+    unless the solver's ``result`` says it is not (:attr:`PIResult.NOT_FINITE`)."""
     p = os.fspath(path)
-    try:
-        data = np.load(p, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"SDP map {p!r} cannot be read: {err}") from None
-    with data:
-        if "__format__" not in data or str(data["__format__"]) != MAP_FORMAT:
-            raise ValueError(f"SDP map {p!r}: not a hevjax SDP map file ({MAP_FORMAT})")
-        f = {k: data[k] for k in data.files}
+    f = load_npz(p, "SDP map", MAP_FORMAT, MAP_SCHEMA, remedy="re-solve the map (hevjax sdp solve)")
+    bad = int(np.size(f["cost_to_go"]) - np.count_nonzero(np.isfinite(f["cost_to_go"])))
+    if bad and int(f["result"]) != PIResult.NOT_FINITE:
+        raise ArtefactError("SDP map", p, f"has {bad} non-finite value{'s' if bad > 1 else ''} in array "
+                                          f"'cost_to_go' (result {PIResult.describe(f['result'])!r})")
     j = jnp.asarray
     m = SDPMap(grid=SDPGrid(soc=j(f["soc"]), speed=j(f["speed"]), acceleration=j(f["acceleration"])),
                engine_on=j(f["engine_on"]), engine_torque=j(f["engine_torque"]), cost_to_go=j(f["cost_to_go"]),
@@ -503,7 +534,11 @@ def cache_dir() -> str:
 def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress=None) -> tuple[SDPMap, str, bool]:
     """The map for ``params`` and an :class:`~hevjax._config.SdpSpec` (default: the shipped
     strategy config), solved on first use and cached, keyed by the fingerprints of the
-    vehicle, the driver model, the grid and the weights. Returns ``(map, path, was_cached)``."""
+    vehicle, the driver model, the grid and the weights. Returns ``(map, path, was_cached)``.
+
+    A cache entry that cannot be read or fails the checks of :func:`load_sdp_map` is a miss
+    with a :class:`~hevjax._artefact.CacheWarning`; one solved for other fingerprints is a
+    quiet miss. Either way the map is solved again and the entry replaced atomically."""
     if spec is None:
         from ._config import load_strategy_config
 
@@ -518,14 +553,22 @@ def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress
     path = os.path.join(cache_dir(), f"sdp-{key}.npz")
     if os.path.exists(path):
         try:
-            return load_sdp_map(path, params, model), path, True
-        except ValueError:
-            pass  # unreadable or stale: solve again
+            m = load_sdp_map(path)
+        except ArtefactError as err:  # unreadable or invalid: warn, solve again, replace it
+            warn_invalid_cache(err, "solving again")
+        else:
+            try:
+                return m.check(params, model), path, True
+            except ValueError:
+                pass  # valid but stale (other fingerprints): solve again
     grid = sdp_grid(params, n_soc=spec.soc_points, speed_step=spec.speed_step,
                     acceleration_step=spec.acceleration_step, acceleration_limit=spec.acceleration_limit)
     m, _ = sdp_solve(params, model, grid, alpha=spec.alpha, beta=spec.beta, n_torques=spec.torques, progress=progress)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    save_sdp_map(m, path)
+    try:
+        save_sdp_map(m, path)  # atomic: a unique temporary file, then a rename
+    except OSError as err:  # an unwritable cache costs the next run a solve, never this run's result
+        warnings.warn(f"SDP map cache entry {path!r} cannot be written ({err.strerror or err}); the map is used "
+                      "but not cached", CacheWarning, stacklevel=2)
     return m, path, False
 
 
@@ -551,7 +594,7 @@ class SDP(AbstractController):
     of a running engine towards zero. Feasibility fallback: when that control is not
     admissible at the actual state (SOC window, component limits), the admissible candidate
     of :func:`hevjax.engine_candidates` with the same engine state and the nearest torque is
-    used (the other engine state if none; engine off if nothing is admissible).
+    used (the other engine state if none; the least unmet demand if nothing is admissible).
     """
 
     map: SDPMap

@@ -30,10 +30,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import os
 import time
+import warnings
 
 import equinox as eqx
 import jax
@@ -42,12 +42,13 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from ._artefact import (FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_arrays, load_npz, one_of, save_npz,
+                        warn_invalid_cache, within)
 from ._control import AbstractController, EngineConstraint, feasible_control
-from ._io import write_atomic_bytes
 from ._powertrain import Control, engine_max_torque, wheel_demand
 from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint, grid_demand
 
-POLICY_FORMAT = "hevjax.SDPPolicy/1"
+POLICY_FORMAT = "hevjax.SDPPolicy/2"  # /2: a content checksum
 VISIT_SEED = 1  # seed of the cycles whose visited states weight the training (random100 uses 0)
 _ACTIVATIONS = {"tanh": jax.nn.tanh, "gelu": jax.nn.gelu, "relu": jax.nn.relu, "silu": jax.nn.silu}
 _TORQUE_MODES = ("newton_metre", "fraction")
@@ -472,38 +473,71 @@ def size_report(policy: SDPPolicy, sdp_map: SDPMap) -> dict:
 
 
 def save_sdp_policy(policy: SDPPolicy, path: "str | os.PathLike", info: dict | None = None) -> None:
-    """Write the policy (``.npz``, atomically): the weights at their dtype, the layer sizes,
-    the activation, the torque mode, ``n_torques``, the fingerprints, and ``info`` (JSON)."""
+    """Write the policy (``.npz``, atomically, with a content checksum:
+    :func:`hevjax._artefact.save_npz`): the weights at their dtype, the layer sizes, the
+    activation, the torque mode, ``n_torques``, the fingerprints, and ``info`` (JSON)."""
     net = policy.net
-    arrays = {"lo": net.lo, "hi": net.hi, "torque_scale": net.torque_scale}
+    arrays = {"n_layers": len(net.layers), "activation": net.activation, "torque_mode": net.torque_mode,
+              "n_torques": policy.n_torques, "vehicle_fingerprint": policy.vehicle_fingerprint,
+              "model_fingerprint": policy.model_fingerprint, "map_fingerprint": policy.map_fingerprint,
+              "info_json": json.dumps(info or {}), "lo": net.lo, "hi": net.hi, "torque_scale": net.torque_scale}
     for i, layer in enumerate(net.layers):
         arrays[f"layer{i}_weight"] = layer.weight
         arrays[f"layer{i}_bias"] = layer.bias
-    buf = io.BytesIO()
-    np.savez(buf, __format__=np.asarray(POLICY_FORMAT), n_layers=np.asarray(len(net.layers)),
-             activation=np.asarray(net.activation), torque_mode=np.asarray(net.torque_mode),
-             n_torques=np.asarray(policy.n_torques), vehicle_fingerprint=np.asarray(policy.vehicle_fingerprint),
-             model_fingerprint=np.asarray(policy.model_fingerprint),
-             map_fingerprint=np.asarray(policy.map_fingerprint),
-             info_json=np.asarray(json.dumps(info or {})), **{k: np.asarray(v) for k, v in arrays.items()})
-    write_atomic_bytes(path, buf.getvalue())
+    save_npz(path, POLICY_FORMAT, arrays)
+
+
+def _json_object(a) -> str | None:
+    try:
+        ok = isinstance(json.loads(str(a)), dict)
+    except ValueError:
+        ok = False
+    return None if ok else "that is not a JSON object"
+
+
+_POLICY_SCHEMA = {  # what _read checks first (the layers follow from n_layers)
+    "n_layers": Field(INT, (), check=within(1, 64)),
+    "activation": Field(STR, (), check=one_of(*_ACTIVATIONS)),
+    "torque_mode": Field(STR, (), check=one_of(*_TORQUE_MODES)),
+    "n_torques": Field(INT, (), check=within(1)),
+    "vehicle_fingerprint": Field(STR),
+    "model_fingerprint": Field(STR),
+    "map_fingerprint": Field(STR),
+    "info_json": Field(STR, (), check=_json_object),
+    "lo": Field(FLOAT, (3,), finite=True),
+    "hi": Field(FLOAT, (3,), finite=True),
+    "torque_scale": Field(FLOAT, (), finite=True, check=within(0.0, open_lo=True)),
+}
+
+
+def _layer_schema(n_layers: int) -> dict:
+    """Layer ``i``: weight ``(w{i+1}, w{i})`` and bias ``(w{i+1},)``, finite, with ``w0 = 4``
+    inputs and ``2`` outputs of the last layer: the shapes chain."""
+    width = lambda i: 4 if i == 0 else 2 if i == n_layers else f"w{i}"  # noqa: E731
+    schema = {}
+    for i in range(n_layers):
+        schema[f"layer{i}_weight"] = Field(FLOAT, (width(i + 1), width(i)), finite=True)
+        schema[f"layer{i}_bias"] = Field(FLOAT, (width(i + 1),), finite=True)
+    return schema
 
 
 def _read(path):
+    """The verified arrays of a policy file (``ValueError`` naming the file and the problem):
+    readable, format :data:`POLICY_FORMAT`, checksum, the settings, ``lo < hi`` and the layers'
+    finite weights with chaining shapes."""
     p = os.fspath(path)
-    try:
-        data = np.load(p, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"SDP policy {p!r} cannot be read: {err}") from None
-    with data:
-        if "__format__" not in data or str(data["__format__"]) != POLICY_FORMAT:
-            raise ValueError(f"SDP policy {p!r}: not a hevjax SDP policy file ({POLICY_FORMAT})")
-        return {k: data[k] for k in data.files}
+    f = load_npz(p, "SDP policy", POLICY_FORMAT, _POLICY_SCHEMA, remedy="refit the policy (fit_sdp_policy)")
+    check_arrays(f, _layer_schema(int(f["n_layers"])), p, "SDP policy")
+    if not np.all(f["lo"] < f["hi"]):
+        raise ArtefactError("SDP policy", p, f"has input bounds lo {f['lo'].tolist()} not below hi "
+                                             f"{f['hi'].tolist()}")
+    return f
 
 
 def load_sdp_policy(path: "str | os.PathLike", params=None, model=None, sdp_map: SDPMap | None = None) -> SDPPolicy:
     """Read a policy written by :func:`save_sdp_policy`; with ``params`` (``model``, ``sdp_map``)
-    it must have been fitted for them (``ValueError`` naming the mismatch otherwise)."""
+    it must have been fitted for them (``ValueError`` naming the mismatch otherwise).
+    The file is verified first (see :func:`_read` and :mod:`hevjax._artefact`)."""
     f = _read(path)
     layers = []
     for i in range(int(f["n_layers"])):
@@ -521,7 +555,8 @@ def load_sdp_policy(path: "str | os.PathLike", params=None, model=None, sdp_map:
 
 
 def read_policy_info(path: "str | os.PathLike") -> dict:
-    """The ``info`` dict saved with a policy (training time, losses, agreement, settings)."""
+    """The ``info`` dict saved with a policy (training time, losses, agreement, settings);
+    the file is verified as by :func:`load_sdp_policy`."""
     return json.loads(str(_read(path)["info_json"]))
 
 
@@ -531,7 +566,11 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
     solved on first use), its visited states on ``training.visit_cycles`` generated cycles
     (seed ``training.visit_seed``), fitted with ``training`` (default :class:`PolicyTraining`)
     and cached in :func:`hevjax._sdp.cache_dir`, keyed by the map's fingerprints and the
-    training settings. ``progress``: ``callable(str)``. Returns ``(policy, path, was_cached)``."""
+    training settings. ``progress``: ``callable(str)``. Returns ``(policy, path, was_cached)``.
+
+    A cache entry that cannot be read or fails the checks of :func:`load_sdp_policy` is a miss
+    with a :class:`~hevjax._artefact.CacheWarning`; one fitted for other fingerprints is a quiet
+    miss. Either way the policy is fitted again and the entry replaced atomically."""
     training = PolicyTraining() if training is None else training
     say = (lambda msg: None) if progress is None else progress
     if model is None:
@@ -545,9 +584,14 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
     path = os.path.join(cache_dir(), f"sdp-mlp-{key}.npz")
     if os.path.exists(path):
         try:
-            return load_sdp_policy(path, params, model, m), path, True
-        except ValueError:
-            pass  # unreadable or stale: fit again
+            policy = load_sdp_policy(path)
+        except ArtefactError as err:  # unreadable or invalid: warn, fit again, replace it
+            warn_invalid_cache(err, "fitting again")
+        else:
+            try:
+                return policy.check(params, model, m), path, True
+            except ValueError:
+                pass  # valid but stale (other fingerprints): fit again
     weights = None
     if training.visit_cycles > 0:
         say(f"visited states: {training.visit_cycles} generated cycles, seed {training.visit_seed}")
@@ -557,5 +601,9 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
     policy, info = fit_sdp_policy(m, params, weights=weights, progress=lambda s, loss: say(
         f"  step {s}: loss {loss:.4f}"), **fields)
     info = dict(info, training=dataclasses.asdict(training), sizes=size_report(policy, m))
-    save_sdp_policy(policy, path, info)
+    try:
+        save_sdp_policy(policy, path, info)  # atomic: a unique temporary file, then a rename
+    except OSError as err:  # an unwritable cache costs the next run a fit, never this run's result
+        warnings.warn(f"SDP policy cache entry {path!r} cannot be written ({err.strerror or err}); the policy is "
+                      "used but not cached", CacheWarning, stacklevel=2)
     return policy, path, False

@@ -176,6 +176,20 @@ def _on_cycle_axis(mesh, cycles, controller, per_cycle, initial_soc):
     return n, cycles, controller, initial_soc
 
 
+def _check_initial_soc(params, initial_soc) -> None:
+    """``ValueError`` for a (concrete) initial SOC outside the SOC window: the step keeps the SOC in
+    the window from any state inside it, and only from there."""
+    values = [initial_soc, params.soc_initial, params.battery.soc_min, params.battery.soc_max]
+    if any(isinstance(v, jax.core.Tracer) for v in values):
+        return
+    soc = np.asarray(params.soc_initial if initial_soc is None else initial_soc, float)
+    lo, hi = float(params.battery.soc_min), float(params.battery.soc_max)
+    bad = ~((soc >= lo - 1e-12) & (soc <= hi + 1e-12))
+    if np.any(bad):
+        raise ValueError(f"initial SOC {np.atleast_1d(soc)[np.atleast_1d(bad)][:5].tolist()}; allowed: within the SOC "
+                         f"window [{lo:g}, {hi:g}] (battery soc_min, soc_max), finite")
+
+
 def simulate(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
              trajectory: bool = False, initial_soc=None, *, devices=None) -> Solution:
     """Run ``controller`` on every cycle of ``cycles``; one compilation per shape.
@@ -188,6 +202,7 @@ def simulate(params: VehicleParams, controller: AbstractController, cycles: Cycl
     is padded with dummy cycles to a multiple of their count and the padding is dropped from
     the result; with one device the call is a plain jitted call.
     """
+    _check_initial_soc(params, initial_soc)
     mesh = sharding_mesh(devices, params, controller, cycles, initial_soc)
     if mesh is None:
         return _simulate(params, controller, cycles, trajectory, initial_soc)
@@ -200,6 +215,7 @@ def simulate_per_cycle(params: VehicleParams, controllers: AbstractController, c
     """Like :func:`simulate`, with one controller per cycle: every array leaf of ``controllers``
     carries the cycle axis (a co-state per cycle, a replayed control sequence per cycle).
     ``devices``: as :func:`simulate` (padding repeats the last cycle's controller)."""
+    _check_initial_soc(params, initial_soc)
     mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
     if mesh is None:
         return _simulate_per_cycle(params, controllers, cycles, trajectory, initial_soc)
@@ -216,6 +232,7 @@ def simulate_sweep(params: VehicleParams, controllers: AbstractController, cycle
     ``devices``: as :func:`simulate`; with at least as many settings as devices the sweep axis
     is sharded (padded by repeating the last setting), otherwise the cycle axis.
     """
+    _check_initial_soc(params, initial_soc)
     mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
     if mesh is None:
         return _simulate_sweep(params, controllers, cycles, initial_soc)
@@ -235,6 +252,7 @@ def simulate_initial_soc(params: VehicleParams, controller: AbstractController, 
 
     ``per_cycle`` (static): the controller carries one set of parameters per cycle (leading axis).
     ``devices``: as :func:`simulate` (the cycle axis is sharded)."""
+    _check_initial_soc(params, initial_socs)
     mesh = sharding_mesh(devices, params, controller, cycles, initial_socs)
     if mesh is None:
         return _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle)
@@ -290,7 +308,11 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
 
     ``per_cycle``: the controller's array leaves carry the cycle axis (in the order of ``cycles``);
     each bucket gets its slice. ``devices``: passed on to the runner when given (the runners of
-    this module shard over all devices by default; see :func:`simulate`)."""
+    this module shard over all devices by default; see :func:`simulate`). The cycles must be
+    sampled at the vehicle's time step (:func:`hevjax.check_time_step`)."""
+    from ._cycles import check_time_step
+
+    check_time_step(cycles, params)
     if devices is not None:
         kwargs["devices"] = devices
     if runner is None:

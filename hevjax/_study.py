@@ -43,7 +43,10 @@ def _pmp(params, cycles, strategy_config, progress):
     r = pmp_solve(params, cycles, progress=progress)
     info = dict(costate=r["costate"].tolist(), equivalence_factor=r["equivalence_factor"].tolist(),
                 reachable=r["reachable"].tolist(), converged=r["converged"].tolist(),
-                unreachable_cycles=[c.name for c, ok in zip(cycles, r["reachable"]) if not ok])
+                unreachable_cycles=[c.name for c, ok in zip(cycles, r["reachable"]) if not ok],
+                optimum_feasible=r["reachable"].tolist(),
+                optimum_reason=[None if ok else "PMP: the target SOC is not reachable by any co-state in the "
+                                "bisection range (final SOCs at its ends do not bracket it)" for ok in r["reachable"]])
     return PMP(costate=jnp.asarray(r["costate"])), True, info
 
 
@@ -53,9 +56,11 @@ def _dp(params, cycles, strategy_config, progress):
     choice = np.zeros((len(cycles), longest), np.int32)
     for i, ch in enumerate(r["choice"]):
         choice[i, : ch.size] = ch
-    info = dict(dp_fuel_g=(r["fuel"] * 1e3).tolist(), feasible=r["feasible"].tolist(),
-                soc_points=r["soc_points"].tolist(),
-                infeasible_cycles=[c.name for c, ok in zip(cycles, r["feasible"]) if not ok])
+    info = dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r["fuel"], r["feasible"])],
+                dp_feasible=r["feasible"].tolist(), soc_points=r["soc_points"].tolist(),
+                optimum_feasible=r["feasible"].tolist(),
+                optimum_reason=[None if ok else f"DP: no admissible path reaches the final SOC window on the "
+                                f"{n}-point SOC grid" for ok, n in zip(r["feasible"], r["soc_points"])])
     return Replay(choice=jnp.asarray(choice)), True, info
 
 
@@ -69,11 +74,15 @@ def _ecms(params, cycles, strategy_config, progress):
                              kp=e.kp, psi_kg_per_event=e.psi)
 
 
-def _sdp(params, cycles, strategy_config, progress):
+def _sdp(params, cycles, strategy_config, progress, sdp_map=None):
     from ._config import load_strategy_config
-    from ._sdp import SDP, cached_sdp_map
+    from ._sdp import SDP, cached_sdp_map, load_sdp_map
 
     spec = load_strategy_config(strategy_config).sdp
+    if sdp_map is not None:  # a map file given by the user: verified, never re-solved
+        m = load_sdp_map(sdp_map, params)
+        return SDP(map=m), False, dict(alpha=float(m.alpha), beta_kg_per_event=float(m.beta), map=str(sdp_map),
+                                       map_cached=False, map_iterations=int(m.iterations), map_result=int(m.result))
     report = None if progress is None else (
         lambda it, imp: progress(f"policy iteration {int(it)}, cost improvement {float(imp):.2e} kg"))
     m, path, was_cached = cached_sdp_map(params, spec, progress=report)
@@ -104,18 +113,22 @@ _BUILDERS = {
 }
 
 
-def build_strategy(name: str, params, cycles, strategy_config=None, progress=None):
+def build_strategy(name: str, params, cycles, strategy_config=None, progress=None, sdp_map=None):
     """``(controller, per_cycle, info)`` for the strategy ``name`` on ``cycles``.
 
     On-line strategies are calibrated from the strategy config (default: shipped);
     the off-line ones (``pmp``, ``dp``) are solved on the cycles first and come
     back as per-cycle controllers. The driveability rules switched on in the config
     wrap the on-line strategies of the study (``ONLINE``); ``info["driveability"]``
-    lists them.
+    lists them. ``sdp_map``: a map file for ``sdp`` (:func:`hevjax.load_sdp_map`: verified, a
+    ``ValueError`` naming it if it is not valid) instead of the cached default map.
     """
     if name not in _BUILDERS:
         raise ValueError(f"strategy {name!r}; allowed: {', '.join(_BUILDERS)}")
-    ctrl, per_cycle, info = _BUILDERS[name](params, cycles, strategy_config, progress)
+    if name == "sdp":
+        ctrl, per_cycle, info = _sdp(params, cycles, strategy_config, progress, sdp_map)
+    else:
+        ctrl, per_cycle, info = _BUILDERS[name](params, cycles, strategy_config, progress)
     if name in ONLINE:
         from ._config import load_strategy_config
         from ._driveability import with_driveability
@@ -172,8 +185,19 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
     dwells = s["dwell_histogram"].sum(-1)
     eff = pathway_efficiencies(s["pathway"])
     kinds = {c.name: classify(c) for c in cycles}
+    info = dict(info or {})
+    optimum_ok = info.pop("optimum_feasible", None)
+    optimum_why = info.pop("optimum_reason", None)
+    dt = float(params.time_step)
     rows = {}
     for i, c in enumerate(cycles):
+        reasons, undefined = [], {}
+        if s["unmet_steps"][i] > 0:
+            reasons.append(f"demand unmet on {int(s['unmet_steps'][i])} step(s) ({s['unmet_steps'][i] * dt:g} s): "
+                           "engine and motor at their limits (SOC window included) could not drive the cycle")
+        optimum_failed = optimum_ok is not None and not optimum_ok[i]
+        if optimum_failed:
+            reasons.append(optimum_why[i])
         rows[c.name] = dict(kind=kinds[c.name],
             fuel_g=float(s["fuel"][i] * 1e3), fuel_l_per_100km=l100(s["fuel"][i], s["distance"][i]),
             fuel_l_per_100km_corrected=l100(corrected[i], s["distance"][i]),
@@ -187,10 +211,23 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
             status=Status.describe(int(s["status"][i])),
             rule_counts={k: int(v[i]) for k, v in rules.items()},
             **{k: _nan_to_none(v[i]) for k, v in eff.items()})
+        row = rows[c.name]
+        if not s["distance"][i] > 0:
+            for key in ("fuel_l_per_100km", "fuel_l_per_100km_corrected"):
+                row[key] = None
+                undefined[key] = "zero distance: l/100 km is undefined"
+        if optimum_failed:
+            for key in ("fuel_g", "fuel_l_per_100km", "fuel_l_per_100km_corrected"):
+                row[key] = None
+                undefined[key] = f"infeasible optimum: {optimum_why[i]}"
+        row.update(feasible=not reasons, infeasible_reasons=reasons, undefined=undefined)
     total = {k: v.sum() for k, v in s["pathway"].items()}
     agg = pathway_efficiencies(total)
+    infeasible = [n for n, r in rows.items() if not r["feasible"]]
+    undefined_fuel = [n for n, r in rows.items() if r["fuel_g"] is None]
     return dict(
-        strategy=name, **fuel_averages(rows), fuel_g=float(s["fuel"].sum()) * 1e3,
+        strategy=name, feasible=not infeasible, infeasible_cycles=infeasible,
+        **fuel_averages(rows), fuel_g=None if undefined_fuel else float(s["fuel"].sum()) * 1e3,
         by_kind={k: fuel_averages({n: r for n, r in rows.items() if kinds[n] == k}) for k in KINDS
                  if k in kinds.values()},
         duration_s=float(s["duration"].sum()),
@@ -205,7 +242,7 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
         rule_counts={k: int(v.sum()) for k, v in rules.items()},
         **{k: _nan_to_none(v) for k, v in agg.items()},
         soc_correction_initial_socs=socs.tolist(),
-        **(info or {}), per_cycle=rows)
+        **info, per_cycle=rows)
 
 
 def fuel_averages(rows: dict) -> dict:
@@ -213,16 +250,31 @@ def fuel_averages(rows: dict) -> dict:
     ``fuel_l_per_100km`` (total fuel / total distance, the distance-weighted mean) and
     ``fuel_l_per_100km_cycle_mean`` (the mean of per-cycle figures, every cycle weighs the
     same), and the SOC-corrected ``fuel_l_per_100km_corrected[_cycle_mean]``; with
-    ``n_cycles`` and ``distance_km``."""
+    ``n_cycles`` and ``distance_km``. A figure is ``None``, with its reason in ``undefined``,
+    when a cycle's fuel is undefined (an infeasible optimum) or there is no distance; cycles of
+    zero distance have no l/100 km and are left out of the cycle mean (counted in
+    ``zero_distance_cycles``)."""
     if not rows:
         return dict(n_cycles=0)
     dist = np.array([r["distance_km"] for r in rows.values()])
-    out = dict(n_cycles=len(rows), distance_km=float(dist.sum()))
+    moving = dist > 0
+    out = dict(n_cycles=len(rows), distance_km=float(dist.sum()), zero_distance_cycles=int((~moving).sum()))
+    undefined = {}
     for key in ("fuel_l_per_100km", "fuel_l_per_100km_corrected"):
-        per = np.array([r[key] for r in rows.values()])
-        weighted = np.where(dist > 0, per * dist, 0.0).sum()  # = total fuel / total distance
-        out[key] = float(weighted / dist.sum()) if dist.sum() > 0 else None
-        out[key + "_cycle_mean"] = float(per.mean())
+        per = [r[key] for r, m in zip(rows.values(), moving) if m]
+        missing = [n for (n, r), m in zip(rows.items(), moving) if m and r[key] is None]
+        if missing:
+            out[key] = out[key + "_cycle_mean"] = None
+            why = f"undefined on {len(missing)} cycle(s) ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''})"
+            undefined[key] = undefined[key + "_cycle_mean"] = why
+        elif not per:
+            out[key] = out[key + "_cycle_mean"] = None
+            undefined[key] = undefined[key + "_cycle_mean"] = "zero distance: l/100 km is undefined"
+        else:
+            per = np.array(per)
+            out[key] = float((per * dist[moving]).sum() / dist[moving].sum())  # = total fuel / total distance
+            out[key + "_cycle_mean"] = float(per.mean())
+    out["undefined"] = undefined
     return out
 
 
@@ -246,8 +298,8 @@ def add_gains(results: dict, baseline: str = "thermal") -> None:
             k["gain_vs_thermal_pct_cycle_mean"] = None if b is None else gain_pct(k.get(mean), b.get(mean))
         for name, c in r["per_cycle"].items():
             b = None if base is None else base["per_cycle"].get(name)
-            c["gain_vs_thermal_pct"] = (None if b is None else
-                                        100.0 * (1.0 - c["fuel_l_per_100km_corrected"] / b["fuel_l_per_100km_corrected"]))
+            c["gain_vs_thermal_pct"] = None if b is None else gain_pct(c["fuel_l_per_100km_corrected"],
+                                                                    b["fuel_l_per_100km_corrected"])
 
 
 def table(results: dict) -> str:
@@ -264,12 +316,18 @@ def table(results: dict) -> str:
              f"{'final SOC %':>11s} {'gain %':>7s} {'gain mean %':>11s} {'eta_pt %':>8s} {'Z_dir %':>7s} "
              f"{'dwell<20s %':>11s} {'unmet s':>7s}"]
     for name, r in results.items():
-        lines.append(f"{name:12s} {r['fuel_l_per_100km']:8.3f} {r['fuel_l_per_100km_corrected']:9.3f} "
+        label = name if r.get("feasible", True) else name + " !"
+        lines.append(f"{label:12s} {num(r['fuel_l_per_100km'], 8, 3)} {num(r['fuel_l_per_100km_corrected'], 9, 3)} "
                      f"{num(r.get('fuel_l_per_100km_corrected_cycle_mean'), 7, 3)} "
                      f"{r['engine_events_per_min']:10.2f} {100 * r['final_soc_mean']:11.2f} "
                      f"{num(r.get('gain_vs_thermal_pct'), 7, 1)} {num(r.get('gain_vs_thermal_pct_cycle_mean'), 11, 1)} "
                      f"{pct(r['eta_powertrain'])}  "
                      f"{pct(r['z_direct'])} {100 * r['short_dwell_share']:11.1f} {r['unmet_s']:7.0f}")
+    flagged = {n: r for n, r in results.items() if not r.get("feasible", True)}
+    for n, r in flagged.items():
+        lines.append(f"! {n}: infeasible on {len(r['infeasible_cycles'])} of {len(r['per_cycle'])} cycle(s) "
+                     f"({', '.join(r['infeasible_cycles'][:5])}{', ...' if len(r['infeasible_cycles']) > 5 else ''});"
+                     " '-': undefined (infeasible optimum or zero distance)")
     kinds = [k for k in KINDS if any(k in r.get("by_kind", {}) for r in results.values())]
     if len(kinds) > 1:
         lines.append("")

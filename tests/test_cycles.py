@@ -71,7 +71,7 @@ def _error(path):
 def test_resample_only_when_asked(tmp_path):
     path = tmp_path / "gappy.csv"
     path.write_text("time_s,speed_kmh\n0,0\n1,3.6\n3,10.8\n4,0\n")
-    with pytest.raises(ValueError, match=r"row 3: time_s 3 after 1.*or resample=True"):
+    with pytest.raises(ValueError, match=r"row 3: time_s 3 after 1.*pass resample=True \(CLI: --resample\)"):
         hevjax.load_cycle_csv(path)
     cycle = hevjax.load_cycle_csv(path, resample=True)
     np.testing.assert_allclose(cycle.speed, [0, 1, 2, 3, 0])

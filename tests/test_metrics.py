@@ -218,9 +218,12 @@ def test_shipped_strategy_config_identical_to_configs_dir():
 
 def test_cli_compare_json(tmp_path, capsys):
     out = tmp_path / "cmp.json"
+    # the thermal vehicle cannot follow 3 s of artemis_urban's launches: flagged, exit code 3
     assert main(["compare", "--strategies", "thermal,heuristic", "--cycles", "nedc,artemis_urban", "--json", str(out),
-                 "--quiet"]) == 0
+                 "--quiet"]) == 3
     data = json.loads(out.read_text())
+    assert data["strategies"]["thermal"]["infeasible_cycles"] == ["artemis_urban"]
+    assert data["strategies"]["heuristic"]["feasible"] is True
     keys = {"fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
             "final_soc_min", "soc_min", "soc_max", "gain_vs_thermal_pct", "per_cycle"}
     assert set(data["strategies"]) == {"thermal", "heuristic"}
@@ -236,7 +239,7 @@ def test_cli_compare_both_averages_and_kinds(tmp_path, capsys):
     out = tmp_path / "cmp.json"
     cycles = ["nycc", "udds", "wltc_class3b"]  # urban, suburban, mixed by hevjax.classify
     assert main(["compare", "--strategies", "thermal,heuristic", "--cycles", ",".join(cycles), "--json", str(out),
-                 "--quiet"]) == 0
+                 "--quiet", "--allow-infeasible"]) == 0
     data = json.loads(out.read_text())
     for r in data["strategies"].values():
         rows = [r["per_cycle"][c] for c in cycles]

@@ -82,7 +82,7 @@ def test_cli_compare_optimal(tmp_path):
     assert set(data) == {"pmp", "dp"}
     assert abs(data["pmp"]["final_soc_mean"] - 0.5) <= 0.002
     assert abs(data["pmp"]["fuel_l_per_100km"] / data["dp"]["fuel_l_per_100km"] - 1) <= 0.01
-    assert data["pmp"]["equivalence_factor"][0] > 0 and data["dp"]["feasible"] == [True]
+    assert data["pmp"]["equivalence_factor"][0] > 0 and data["dp"]["dp_feasible"] == [True] and data["dp"]["feasible"]
 
 
 def test_ecms_controller_event_cost_reduces_events(params):

@@ -91,7 +91,8 @@ def test_cli_simulate_json(tmp_path, capsys):
 
 def test_cli_csv_path_and_stdout_json(tmp_path, capsys):
     csv = tmp_path / "mine.csv"
-    csv.write_text("time_s,speed_kmh\n" + "".join(f"{t},{min(t, 30 - t) * 3.0 if t < 30 else 0}\n"
+    # standstill first: step 0 is in neutral, so a thermal launch there would be unmet (exit code 3)
+    csv.write_text("time_s,speed_kmh\n" + "".join(f"{t},{max(min(t - 1, 31 - t), 0) * 3.0}\n"
                                                    for t in range(40)))
     assert main(["simulate", "--cycles", str(csv), "--json", "-", "--quiet"]) == 0
     data = json.loads(capsys.readouterr().out)

@@ -101,8 +101,12 @@ def test_step_invariants(params, demand, control, soc):
                                          abs=1e-15)
     # motor power sign follows the motor torque
     assert np.sign(float(r.motor_power)) == np.sign(tm) or (tm == 0 and float(r.motor_power) == 0)
+    # the SOC window is physical: from inside it no control leaves it; a cut is flagged
+    assert 0.3 <= float(r.soc) <= 0.7
     if int(r.status) & (Status.SOC_LOW | Status.SOC_HIGH):
-        assert not (0.3 <= float(r.soc) <= 0.7)
+        assert float(r.motor_torque) == 0.0 and float(r.soc) == soc
+    assert float(r.unmet_torque) >= 0.0
+    assert (float(r.unmet_torque) > 0) == bool(int(r.status) & Status.DEMAND_UNMET)
 
 
 def test_engine_off_motor_only_launch(params):
@@ -126,7 +130,25 @@ def test_fuel_cut_off_when_braking(params):
 
 def test_low_soc_motoring_is_infeasible(params):
     r = hevjax.step(params, _state(soc=0.30), _control(False, 0.0), _demand(10.0, 1.0, 2))
-    assert int(r.status) & Status.SOC_LOW
+    assert int(r.status) & Status.SOC_LOW and int(r.status) & Status.DEMAND_UNMET
+    # the pack gives nothing below the window: the motor is cut, the SOC stays, the demand is unmet
+    assert float(r.soc) == 0.30 and float(r.motor_torque) == 0.0
+    assert float(r.unmet_torque) == pytest.approx(float(r.wheel_torque))
+
+
+def test_low_soc_engine_supplies_the_rest(params):
+    d = _demand(10.0, 1.0, 2)
+    exact = hevjax.engine_torque_for_demand(params, d)
+    r = hevjax.step(params, _state(soc=0.30), _control(True, float(exact)), d)
+    assert int(r.status) == 0 and float(r.soc) == 0.30 and float(r.unmet_torque) == 0.0
+
+
+def test_engine_charging_beyond_the_window_is_cut(params):
+    # full engine torque at a cruise, battery full: the generator is cut, the excess goes to the brakes
+    d = _demand(15.0, 0.0, 4)
+    r = hevjax.step(params, _state(soc=0.70), _control(True, 200.0), d)
+    assert int(r.status) & Status.SOC_HIGH and not int(r.status) & Status.DEMAND_UNMET
+    assert float(r.soc) == 0.70 and float(r.motor_torque) == 0.0 and float(r.brake_torque) < 0
 
 
 def test_full_battery_sends_braking_to_brakes(params):
