@@ -34,3 +34,15 @@ def _private_cache_dir(tmp_path_factory):
         os.environ.pop("HEVJAX_CACHE_DIR", None)
     else:
         os.environ["HEVJAX_CACHE_DIR"] = old
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop every compiled program after each test module. XLA's CPU executables hold memory
+    mappings; kept for the whole run, the suite's few thousand programs approach the kernel's
+    per-process limit (vm.max_map_count, 65 530), where compilation aborts."""
+    yield
+    import gc
+
+    jax.clear_caches()
+    gc.collect()

@@ -117,11 +117,11 @@ def test_every_strategy_keeps_soc_in_the_window(params, small_sdp, accelerations
         _check_run(params, name, run(params, ctrl, batch, trajectory=True))
 
 
-def test_climb_online_strategies_stay_in_window_and_count_unmet(params, tmp_path):
+def test_climb_online_strategies_stay_in_window_and_count_unmet(params, small_sdp, tmp_path):
     cycle = hevjax.load_cycle_csv(_climb_csv(tmp_path / "climb.csv", seconds=200))
     batch = hevjax.batch_cycles([cycle])
     for ctrl in (hevjax.Heuristic.from_config(), hevjax.ECMS(s0=jnp.asarray(2.5), kp=jnp.asarray(2.0),
-                                                             psi=jnp.asarray(0.0))):
+                                                             psi=jnp.asarray(0.0)), hevjax.SDP(map=small_sdp)):
         sol = hevjax.simulate(params, ctrl, batch, trajectory=True)
         _check_run(params, type(ctrl).__name__, sol)
         assert int(sol.summary.unmet_steps[0]) > 100  # the climb cannot be driven
