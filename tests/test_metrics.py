@@ -276,6 +276,8 @@ def test_cli_simulate_heuristic_json(tmp_path):
 
 @pytest.mark.slow
 def test_cli_compare_default(capsys):
-    assert main(["compare", "--quiet"]) == 0
-    out = capsys.readouterr().out
-    assert "heuristic" in out and "sdp" in out
+    # the pure-thermal baseline leaves 46 s of random100 unmet (docs/validation.md): flagged, exit code 3
+    assert main(["compare", "--quiet"]) == 3
+    captured = capsys.readouterr()
+    assert "heuristic" in captured.out and "sdp" in captured.out and "thermal !" in captured.out
+    assert "thermal is infeasible on 36 of 100 cycle(s)" in captured.err
