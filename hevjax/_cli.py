@@ -115,7 +115,7 @@ def _compare(args) -> int:
 
 
 def _num(x, width, digits):
-    """A figure for a table: ``infeasible``/``-`` for an undefined one, never a number that looks valid."""
+    """A figure for a table: ``-`` for an undefined one (``None``), never a number that looks valid."""
     return "-".rjust(width) if x is None else f"{x:{width}.{digits}f}"
 
 
