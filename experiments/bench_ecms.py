@@ -13,6 +13,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax._study import calibrate_ecms  # noqa: E402
 
 KPS = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0)

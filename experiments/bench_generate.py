@@ -15,6 +15,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 
 
 def main():

@@ -24,6 +24,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax._io import save_figure, write_json  # noqa: E402
 
 KPS = (0.3, 1, 2, 3, 4, 5)

@@ -47,6 +47,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax import _generate, _markov  # noqa: E402  (describe, RANDOM100_MIX: no public accessor)
 
 KS_ACCELERATION_MAX = 0.05

@@ -27,6 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax._study import calibrate_ecms  # noqa: E402
 
 KPS = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0)

@@ -28,6 +28,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax import _sdp_mlp as mlp  # noqa: E402
 from hevjax._io import write_json  # noqa: E402
 from hevjax._sdp import SDP, cached_sdp_map  # noqa: E402

@@ -25,6 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax._reproduce import sweep_panels  # noqa: E402
 from hevjax._study import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
 

@@ -41,6 +41,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
+hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax import _data  # noqa: E402  (raw EPA test points: no public accessor yet)
 
 STUDY_WLTC_L_PER_100KM = 7.406

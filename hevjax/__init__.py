@@ -12,6 +12,16 @@ from ._calibrate import (
     relaxed_step,
 )
 from ._artefact import ArtefactError, CacheWarning
+from ._cache import (
+    cache_dir,
+    cache_info,
+    clear_cache,
+    compilation_cache_wanted,
+    default_compilation_cache,
+    disable_compilation_cache,
+    enable_compilation_cache,
+)
+from ._derived import cached_driver_model, cached_ecms_factor
 from ._config import (
     PlausibilityWarning,
     VehicleSpec,
@@ -63,7 +73,15 @@ from ._generate import (
     write_cycle_set,
 )
 from ._markov import DriverModel, fit_driver_model, load_driver_model, save_driver_model
-from ._policy_iteration import AbstractMDP, PIResult, PISolution, TabularMDP, evaluate_policy, policy_iteration
+from ._policy_iteration import (
+    AbstractMDP,
+    PIResult,
+    PISolution,
+    TabularMDP,
+    evaluate_policy,
+    evaluate_policy_krylov,
+    policy_iteration,
+)
 from ._sdp import (
     SDP,
     HybridSDP,

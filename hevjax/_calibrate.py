@@ -47,7 +47,8 @@ import numpy as np
 import optax
 
 from ._control import admissible, demand_impossible, least_unmet
-from ._optimal import ECMS, default_ecms_factor
+from ._derived import cached_ecms_factor
+from ._optimal import ECMS
 from ._powertrain import (PowertrainState, candidate_count, cycle_demand, engine_candidates, evaluate_candidates,
                           full_torque_candidates, mean_speed)
 from ._sharding import sharding_mesh
@@ -427,7 +428,7 @@ def calibrate_ecms_gradient(params, cycles: list, *, s0=None, kp: float = 1.0, p
     if kp < 0 or psi < 0:
         raise ValueError(f"start kp {kp}, psi {psi}; allowed: >= 0")
     # the reference s0 (PMP on the reference cycles) is not timed: the grid needs it too
-    s0_default = default_ecms_factor(params) if s0_reference is None else float(s0_reference)
+    s0_default = cached_ecms_factor(params)[0] if s0_reference is None else float(s0_reference)
     s0 = s0_default if s0 is None else float(s0)
     relaxation = ECMSRelaxation(s0_start=jnp.asarray(s0), n_torques=n_torques)
 
@@ -471,7 +472,7 @@ def calibrate_heuristic_gradient(params, cycles: list, *, start=None, outer_iter
 
     _check_schedule(outer_iterations, inner_steps, temperature)
     base = Heuristic.from_config() if start is None else start
-    s0_default = default_ecms_factor(params) if s0_reference is None else float(s0_reference)
+    s0_default = cached_ecms_factor(params)[0] if s0_reference is None else float(s0_reference)
     sc = np.asarray(HEURISTIC_SCALES)
     z0 = jnp.asarray([float(base.soc_low), float(base.soc_high), float(base.engine_min_power),
                       float(base.acceleration_max)]) / sc

@@ -145,7 +145,7 @@ def _check_outputs(args, cache: bool = False) -> None:
     check_writable(getattr(args, "json", None), "--json")
     check_writable(getattr(args, "plot", None), "--plot")
     if cache:
-        from ._sdp import cache_dir
+        from ._cache import cache_dir
 
         check_writable(cache_dir(), "the cache folder (HEVJAX_CACHE_DIR)", folder=True)
 
@@ -510,6 +510,9 @@ def _sdp_solve(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hevjax", description="Energy management of parallel hybrids, in JAX.")
+    parser.add_argument("--no-compilation-cache", action="store_true",
+                        help="compile without JAX's persistent compilation cache (default: on, in the hevjax cache "
+                             "folder; also HEVJAX_COMPILATION_CACHE=0)")
     sub = parser.add_subparsers(dest="command", required=True)
     from ._study import strategy_names
 
@@ -639,7 +642,58 @@ def build_parser() -> argparse.ArgumentParser:
     mod.add_argument("--json", default=None, metavar="FILE")
     mod.add_argument("--quiet", action="store_true")
     mod.set_defaults(func=_cycles_model)
+
+    cache = sub.add_parser("cache", help="the cache folder: compiled programs, SDP maps, policies, factors")
+    kc = cache.add_subparsers(dest="cache_command", required=True)
+    info = kc.add_parser("info", help="where the cache is and what it holds")
+    info.add_argument("--json", default=None, metavar="FILE", help="write JSON to FILE ('-': stdout)")
+    info.set_defaults(func=_cache_info)
+    clear = kc.add_parser("clear", help="delete cached compiled programs and/or derived artefacts")
+    clear.add_argument("--what", default="all", choices=("all", "compiled", "artefacts"),
+                       help="compiled: JAX's compiled programs; artefacts: SDP maps, policies, ECMS factors, driver "
+                            "models (default: all)")
+    clear.add_argument("--json", default=None, metavar="FILE", help="write JSON to FILE ('-': stdout)")
+    clear.set_defaults(func=_cache_clear)
     return parser
+
+
+def _cache_report(args, payload: dict, lines: list[str]) -> int:
+    from ._io import write_json
+
+    check = getattr(args, "json", None)
+    if check == "-":
+        write_json("-", payload)
+        return 0
+    for line in lines:
+        print(line)
+    if check:
+        write_json(check, payload)
+    return 0
+
+
+def _mb(n: int) -> str:
+    return f"{n / 2**20:.1f} MB"
+
+
+def _cache_info(args) -> int:
+    from ._cache import cache_info, compilation_cache_wanted
+
+    i = cache_info()
+    i["compilation_cache"] = "on" if compilation_cache_wanted() else "off (HEVJAX_COMPILATION_CACHE)"
+    return _cache_report(args, i, [
+        f"folder              {i['folder']}",
+        f"compilation cache   {i['compilation_cache']}",
+        f"compiled programs   {i['compiled']['files']} files, {_mb(i['compiled']['bytes'])}",
+        f"derived artefacts   {i['artefacts']['files']} files, {_mb(i['artefacts']['bytes'])}"])
+
+
+def _cache_clear(args) -> int:
+    from ._cache import clear_cache
+
+    r = clear_cache(args.what)
+    lines = [f"removed from {r['folder']}:"] + [f"  {k:10s} {v['files']} files, {_mb(v['bytes'])}"
+                                                 for k, v in r["removed"].items()]
+    return _cache_report(args, r, lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -648,6 +702,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         _enable_x64()
+        if args.command != "cache" and not args.no_compilation_cache:
+            from ._cache import compilation_cache_wanted, enable_compilation_cache
+
+            if compilation_cache_wanted():
+                with warnings.catch_warnings():
+                    warnings.showwarning = lambda message, category, *rest, **kw: print(
+                        f"hevjax: warning: {message}", file=sys.stderr)
+                    enable_compilation_cache()
         with warnings.catch_warnings():
             warnings.showwarning = lambda message, category, *rest, **kw: print(
                 f"hevjax: warning: {message}", file=sys.stderr)

@@ -9,6 +9,15 @@ parameters (sweepable, differentiable) with two methods:
 
 ``prepare(params)`` returns the vehicle the strategy drives (the default: unchanged).
 
+``step_table(params, demand)`` returns what the controller evaluates at a step that depends
+neither on the powertrain state nor on the controller state: the :class:`~hevjax._powertrain.CandidateTable`
+of its candidates (the drive stage of each, :func:`hevjax.drive_stage`), or ``None`` (the
+default). The simulator evaluates it for blocks of steps before the loop over time,
+vectorised over steps and candidates, and hands each step its table in ``demand.candidates``;
+:func:`hevjax._powertrain.candidate_table` takes it from there, or builds it in the step when
+there is none (a direct call of ``step``, or the simulator's ``precompute=False``): the same
+numbers either way, to rounding (XLA may round a batch and a single evaluation differently).
+
 Driveability rules (:mod:`hevjax._driveability`) wrap a controller and call
 ``step_constrained(..., constraint)`` with an :class:`EngineConstraint` (force the
 engine off or on, cap its torque). The default implementation takes the
@@ -30,15 +39,17 @@ from jaxtyping import Array, Float
 from ._interp import interp1d
 from ._params import VehicleParams
 from ._powertrain import (
+    CandidateTable,
     Control,
     Demand,
     PowertrainState,
     Status,
+    StepResult,
+    candidate_table,
     engine_candidates,
     engine_max_torque,
     engine_optimal_torque,
     engine_torque_for_demand,
-    evaluate_candidates,
     full_torque_candidates,
     step,
     wheel_demand,
@@ -74,6 +85,26 @@ class EngineConstraint(eqx.Module):
                                 torque_cap=jnp.minimum(self.torque_cap, inner.torque_cap))
 
 
+class Decision(Control):
+    """A :class:`~hevjax.Control` with its step: ``result`` is :func:`hevjax.step` of the control at the
+    state and demand it was chosen for. Optimising controllers evaluate their candidates anyway;
+    returning the chosen one's result spares the simulator evaluating the step again (it takes
+    ``result`` unless ``precompute=False``). Use it as any control: only the simulator reads ``result``."""
+
+    result: StepResult
+
+
+def _choose(which, a: Control, b: Control) -> Control:
+    """``a`` where ``which``, else ``b``: a :class:`Decision` when both are, else a plain :class:`Control`."""
+    pick = lambda x, y: jax.tree_util.tree_map(lambda u, v: jnp.where(which, u, v), x, y)  # noqa: E731
+    control = Control(engine_on=jnp.where(which, a.engine_on, b.engine_on),
+                      engine_torque=jnp.where(which, a.engine_torque, b.engine_torque))
+    if isinstance(a, Decision) and isinstance(b, Decision):
+        return Decision(engine_on=control.engine_on, engine_torque=control.engine_torque,
+                        result=pick(a.result, b.result))
+    return control
+
+
 def demand_impossible(params, demand, n_torques):
     """True when even the full engine and motor torque cannot meet the step's wheel demand."""
     controls = engine_candidates(params, demand, n_torques)
@@ -88,57 +119,103 @@ def admissible(status, full, impossible) -> jax.Array:
     return (status == 0) | (impossible & (status == _UNMET) & full)
 
 
-def least_unmet(results, allowed=None) -> jax.Array:
+def least_unmet(results, allowed=None, *, best=None, any_allowed=None) -> jax.Array:
     """Index of the candidate leaving the least wheel torque unmet (ties: the least fuel, then the
     lowest index), among ``allowed`` when any is: the fallback when no candidate is admissible.
-    The step keeps every candidate inside the SOC window, so the fallback does too."""
+    The step keeps every candidate inside the SOC window, so the fallback does too.
+    ``best`` (the least unmet torque of that pool) and ``any_allowed`` (``allowed.any()``): when the
+    caller has them already."""
     unmet = results.unmet_torque
-    pool = jnp.ones(unmet.shape, bool) if allowed is None else jnp.where(allowed.any(), allowed, True)
-    best = jnp.min(jnp.where(pool, unmet, jnp.inf))
+    if allowed is None:
+        pool = jnp.ones(unmet.shape, bool)
+    else:
+        pool = jnp.where(allowed.any() if any_allowed is None else any_allowed, allowed, True)
+    best = jnp.min(jnp.where(pool, unmet, jnp.inf)) if best is None else best
     tie = pool & (unmet <= best + 1e-9 * jnp.maximum(1.0, best))
     return jnp.argmin(jnp.where(tie, results.fuel, jnp.inf))
 
 
-def constrained_minimum(params, state, demand, n_torques, score, constraint: EngineConstraint) -> Control:
+def _candidate_reduce(argmins=(), mins=(), anys=()):
+    """Over the candidate axis (last), in one pass: ``jnp.argmin`` of each of ``argmins``, ``jnp.min`` of each
+    of ``mins``, ``jnp.any`` of each of ``anys`` (NaN-free keys). One variadic reduction instead of one per
+    quantity: on CPU each reduction over a few dozen candidates is a loop of its own, which re-evaluates
+    the elementwise work feeding it."""
+    shape = jnp.broadcast_shapes(*[jnp.shape(a) for a in (*argmins, *mins, *anys)])
+    n = shape[-1]
+    index = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), shape)
+    bits = sum((jnp.asarray(a, jnp.int32) << j for j, a in enumerate(anys)), jnp.zeros(shape, jnp.int32))
+    operands = [bits] + [x for k in argmins for x in (jnp.broadcast_to(k, shape), index)]
+    operands += [jnp.broadcast_to(k, shape) for k in mins]
+    inits = [jnp.int32(0)] + [x for k in argmins for x in (jnp.asarray(jnp.inf, k.dtype), jnp.int32(n))]
+    inits += [jnp.asarray(jnp.inf, k.dtype) for k in mins]
+    a_count = len(argmins)
+
+    def combine(a, b):
+        out = [a[0] | b[0]]
+        for j in range(a_count):
+            av, ai, bv, bi = a[1 + 2 * j], a[2 + 2 * j], b[1 + 2 * j], b[2 + 2 * j]
+            first = (av < bv) | ((av == bv) & (ai < bi))  # the lowest value, then the lowest index
+            out += [jnp.where(first, av, bv), jnp.where(first, ai, bi)]
+        out += [jnp.minimum(x, y) for x, y in zip(a[1 + 2 * a_count:], b[1 + 2 * a_count:])]
+        return tuple(out)
+
+    red = jax.lax.reduce(tuple(operands), tuple(inits), combine, (len(shape) - 1,))
+    found = [red[2 + 2 * j] for j in range(a_count)]
+    return (found, list(red[1 + 2 * a_count:]), [((red[0] >> j) & 1) != 0 for j in range(len(anys))])
+
+
+def constrained_minimum(params, state, demand, n_torques, score, constraint: EngineConstraint,
+                        table: CandidateTable | None = None) -> Decision:
     """The admissible candidate of :func:`hevjax.engine_candidates` with the lowest ``score(results,
     controls)`` among those the constraint allows; if the constraint leaves none, among all
     admissible ones (the rule gives way); when none is admissible, :func:`least_unmet` (within the
-    constraint when it allows any)."""
-    controls = engine_candidates(params, demand, n_torques)
-    r = evaluate_candidates(params, state, controls, demand)
-    full = full_torque_candidates(n_torques)
-    ok = admissible(r.status, full, demand_impossible(params, demand, n_torques))
-    allowed = ok & constraint.allows(controls.engine_on, controls.engine_torque)
-    use = jnp.where(allowed.any(), allowed, ok)
+    constraint when it allows any).
+
+    The candidates' results are :func:`hevjax.evaluate_candidates` at ``state``, from the step's
+    :class:`~hevjax._powertrain.CandidateTable` (``table``; default
+    :func:`~hevjax._powertrain.candidate_table`: the precomputed one in ``demand.candidates``); the
+    chosen one comes back as a :class:`Decision` (its result among them)."""
+    table = candidate_table(params, demand, n_torques) if table is None else table
+    controls = table.controls
+    r = table.results(params, state.soc)
+    ok = admissible(r.status, full_torque_candidates(n_torques), table.impossible)
+    allows = constraint.allows(controls.engine_on, controls.engine_torque)
+    allowed = ok & allows
     s = score(r, controls)
-    scored = use & (s < jnp.inf)  # an infinite score excludes a candidate while others remain
-    use = jnp.where(scored.any(), scored, use)
-    fallback = least_unmet(r, constraint.allows(controls.engine_on, controls.engine_torque))
-    i = jnp.where(use.any(), jnp.argmin(jnp.where(use, s, jnp.inf)), fallback)
-    return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
+    # The rule: among ``allowed`` if any, else among ``ok``; within that set the finite scores if any
+    # (an infinite score excludes a candidate while others remain), the lowest score; the least unmet
+    # demand if the set is empty. argmin(where(set, s, inf)) gives that choice in every case (all
+    # infinite: index 0, as before), so one pass finds both minima, and the fallback's least unmet.
+    (in_allowed, in_ok), (unmet_allowed, unmet_all), (any_allowed, any_ok, any_allows) = _candidate_reduce(
+        argmins=(jnp.where(allowed, s, jnp.inf), jnp.where(ok, s, jnp.inf)),
+        mins=(jnp.where(allows, r.unmet_torque, jnp.inf), r.unmet_torque), anys=(allowed, ok, allows))
+    fallback = least_unmet(r, allows, best=jnp.where(any_allows, unmet_allowed, unmet_all), any_allowed=any_allows)
+    i = jnp.where(any_allowed, in_allowed, jnp.where(any_ok, in_ok, fallback))
+    return Decision(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i],
+                    result=jax.tree_util.tree_map(lambda a: a[i], r))
 
 
 def enforce(params, state, demand, control: Control, constraint: EngineConstraint, n_torques: int = 20) -> Control:
     """``control`` if it satisfies ``constraint``; otherwise the constraint's nearest control
     (engine forced on: the wanted torque if the engine was on, else the torque that meets the
     demand with the engine alone; capped), if admissible, else the admissible candidate nearest
-    to it within the constraint (any admissible one if none)."""
+    to it within the constraint (any admissible one if none). A :class:`Decision` when ``control``
+    is one (the result of whichever control it returns), else a plain :class:`Control`."""
     on = jnp.where(constraint.force == FREE, control.engine_on, constraint.force == ON)
     torque = jnp.where(control.engine_on, control.engine_torque, engine_torque_for_demand(params, demand))
     torque = jnp.where(on, jnp.minimum(torque, constraint.torque_cap), 0.0)
+    table = candidate_table(params, demand, n_torques)
     target = Control(engine_on=on, engine_torque=torque)
-    controls = engine_candidates(params, demand, n_torques)
-    impossible = demand_impossible(params, demand, n_torques)
-    target_ok = admissible(step(params, state, target, demand).status, on & (torque >= controls.engine_torque[n_torques]),
-                           impossible)
+    target = Decision(engine_on=on, engine_torque=torque, result=step(params, state, target, demand))
+    target_ok = admissible(target.result.status, on & (torque >= table.controls.engine_torque[n_torques]),
+                           table.impossible)
 
     def distance(r, c):
         return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
 
-    nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint)
-    fixed = jax.tree_util.tree_map(lambda a, b: jnp.where(target_ok, a, b), target, nearest)
-    keep = constraint.allows(control.engine_on, control.engine_torque)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), control, fixed)
+    nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint, table)
+    fixed = _choose(target_ok, target, nearest)
+    return _choose(constraint.allows(control.engine_on, control.engine_torque), control, fixed)
 
 
 def feasible_control(params, state, demand, wanted: Control, constraint: EngineConstraint, n_torques: int) -> Control:
@@ -152,16 +229,15 @@ def feasible_control(params, state, demand, wanted: Control, constraint: EngineC
                                                  engine_torque_for_demand(params, demand)),
                                        constraint.torque_cap), 0.0)
     target = Control(engine_on=on, engine_torque=torque)
-    controls = engine_candidates(params, demand, n_torques)
-    impossible = demand_impossible(params, demand, n_torques)
+    table = candidate_table(params, demand, n_torques)
     target_ok = admissible(step(params, state, target, demand).status,
-                           on & (torque >= controls.engine_torque[n_torques]), impossible)
+                           on & (torque >= table.controls.engine_torque[n_torques]), table.impossible)
 
     def distance(r, c):
         return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
 
-    nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(target_ok, a, b), target, nearest)
+    nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint, table)
+    return _choose(target_ok, target, nearest)
 
 
 class AbstractController(eqx.Module):
@@ -171,6 +247,11 @@ class AbstractController(eqx.Module):
         return params
 
     def init(self, params: VehicleParams):
+        return None
+
+    def step_table(self, params: VehicleParams, demand: Demand) -> CandidateTable | None:
+        """The state-independent part of one step, read by :meth:`step` from ``demand.candidates``
+        (see the module docstring); ``None``: nothing to precompute."""
         return None
 
     @abc.abstractmethod
@@ -279,15 +360,20 @@ class Heuristic(AbstractController):
 
     def step(self, params, state, controller_state, demand):
         on, torque, controller_state = self.target(params, state, controller_state, demand)
-        grid = engine_candidates(params, demand, self.candidates)
-        controls = Control(engine_on=jnp.concatenate([on[None], grid.engine_on]),
-                           engine_torque=jnp.concatenate([torque[None], grid.engine_torque]))
-        r = evaluate_candidates(params, state, controls, demand)
+        table = candidate_table(params, demand, self.candidates)
+        target = Control(engine_on=on, engine_torque=torque)
+        controls = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), target, table.controls)
+        r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), step(params, state, target, demand),
+                                   table.results(params, state.soc))
         admissible = r.feasible & (r.motor_power <= self.discharge_power_max) & (r.motor_power >= -self.charge_power_max)
         distance = jnp.abs(controls.engine_torque - torque) + 1e4 * (controls.engine_on != on)
         big = jnp.inf
-        best_admissible = jnp.argmin(jnp.where(admissible, distance, big))
-        best_feasible = jnp.argmin(jnp.where(r.feasible, distance, big))
-        pick = jnp.where(admissible.any(), best_admissible, jnp.where(r.feasible.any(), best_feasible, 0))
+        (best_admissible, best_feasible), _, (any_admissible, any_feasible) = _candidate_reduce(
+            argmins=(jnp.where(admissible, distance, big), jnp.where(r.feasible, distance, big)),
+            anys=(admissible, r.feasible))
+        pick = jnp.where(any_admissible, best_admissible, jnp.where(any_feasible, best_feasible, 0))
+        # a plain Control: the simulator evaluates its step again, as before issue 17 (handing over r[pick]
+        # would be a little faster, but the step of one control and that of the batch may round differently,
+        # and where the rule's torque is exactly the full-load torque that flips the saturation flag)
         chosen = Control(engine_on=controls.engine_on[pick], engine_torque=controls.engine_torque[pick])
         return chosen, controller_state

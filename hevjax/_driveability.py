@@ -40,12 +40,16 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._control import FREE, OFF, ON, AbstractController, EngineConstraint
-from ._powertrain import Control, Demand, engine_torque_for_demand, step, wheel_demand
+from ._powertrain import CandidateTable, Control, Demand, engine_torque_for_demand, step, wheel_demand
 
 KMH = 1 / 3.6
 
 
 def _motor_alone_fails(params, state, demand):
+    """The engine-off control (candidate 0 of :func:`hevjax.engine_candidates`, from the step's precomputed
+    table when there is one) reports a Status bit."""
+    if isinstance(demand.candidates, CandidateTable):
+        return demand.candidates.result(params, state.soc, 0).status != 0
     off = Control(engine_on=jnp.zeros((), bool), engine_torque=jnp.zeros((), params.soc_target.dtype))
     return step(params, state, off, demand).status != 0
 
@@ -64,6 +68,9 @@ class _Rule(AbstractController):
 
     def prepare(self, params):
         return self.inner.prepare(params)
+
+    def step_table(self, params, demand):
+        return self.inner.step_table(params, demand)
 
     def step(self, params, state, controller_state, demand):
         return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())

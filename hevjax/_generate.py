@@ -222,8 +222,11 @@ def _split_mix(n):
 
 
 def reference_driver_model() -> DriverModel:
-    """The driver model fitted on the reference database with the default grids."""
-    return fit_driver_model(reference_cycles())
+    """The driver model fitted on the reference database with the default grids (fitted once and
+    cached: :func:`hevjax._derived.cached_driver_model`)."""
+    from ._derived import cached_driver_model
+
+    return cached_driver_model(reference_cycles())[0]
 
 
 def random100_criteria() -> Plausibility:

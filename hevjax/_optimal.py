@@ -32,9 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._programs import cached_program
 from ._control import AbstractController, EngineConstraint, admissible, constrained_minimum, demand_impossible
 from ._dp import SplitModel, Strict, UniformGrid, boundary_method, dp_solve
 from ._powertrain import (
+    CandidateTable,
     Control,
     battery_stage,
     drive_stage,
@@ -78,6 +80,9 @@ class PMP(AbstractController):
     def __check_init__(self):
         if self.candidates not in PMP_CANDIDATES:
             raise ValueError(f"PMP.candidates = {self.candidates!r}; allowed: {', '.join(PMP_CANDIDATES)}")
+
+    def step_table(self, params, demand):
+        return CandidateTable.build(params, demand, self.n_torques)
 
     def step(self, params, state, controller_state, demand):
         return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
@@ -198,7 +203,7 @@ def dp_controls(n_torques: int):
     return jnp.arange(candidate_count(n_torques), dtype=jnp.int32)[:, None]
 
 
-@eqx.filter_jit
+@cached_program
 def _dp_batch(params, speed, slope, n_steps, soc_grid, n_torques, soc_tolerance, event_cost, boundary, memory_mb):
     from ._powertrain import cycle_demand
 
@@ -315,6 +320,9 @@ class ECMS(AbstractController):
     kp: Float[Array, ""]
     psi: Float[Array, ""]
     n_torques: int = eqx.field(static=True, default=41)
+
+    def step_table(self, params, demand):
+        return CandidateTable.build(params, demand, self.n_torques)
 
     def step(self, params, state, controller_state, demand):
         return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())

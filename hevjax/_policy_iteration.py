@@ -8,10 +8,19 @@ state keeps at least one finite control.
 
 :func:`policy_iteration` alternates
 
-* evaluation: solve ``(I - P_pi) J = c_pi`` for the current policy with restarted
-  GMRES (matrix-free: each product is one Bellman sweep under ``pi``; preconditioned
-  where the MDP offers one), warm-started from the improved cost-to-go. The
-  evaluation may be inexact (modified policy iteration); its residual
+* evaluation: solve ``(I - P_pi) J = c_pi`` for the current policy, matrix-free (each
+  product is one Bellman sweep under ``pi``; preconditioned where the MDP offers one),
+  warm-started from the improved cost-to-go. Two methods (``evaluation=``):
+
+  - ``"krylov"`` (default, :func:`evaluate_policy_krylov`): restarted GMRES with right
+    preconditioning and modified Gram-Schmidt, stopped on the Bellman residual
+    ``max |J - T_pi J|`` itself (the quantity the convergence criterion is stated in),
+    checked at every restart and estimated within a cycle;
+  - ``"jax-gmres"`` (the method before issue 17, :func:`evaluate_policy`):
+    ``jax.scipy.sparse.linalg.gmres``, stopped on the 2-norm of the preconditioned
+    residual.
+
+  The evaluation may be inexact (modified policy iteration); its residual
   ``max |J - T_pi J|`` is recorded and must be below ``evaluation_tolerance`` at the end;
 * improvement: ``pi' = argmin_u Q(J)``, keeping the current control where it is
   within ``tie_tolerance`` of the minimum (no cycling between equal controls);
@@ -31,6 +40,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
+
+EVALUATIONS = ("krylov", "jax-gmres")  # policy-evaluation methods of policy_iteration
 
 
 class PIResult(enum.IntEnum):
@@ -92,7 +103,8 @@ class PISolution(eqx.Module):
     ``cost_to_go`` shape ``S``; ``policy`` int32 shape ``S`` (control index);
     ``improvement_history[i]``: the cost improvement found after evaluation ``i``
     (``nan`` past ``iterations``); ``residual``: of the last evaluation;
-    ``result``: a :class:`PIResult` code.
+    ``result``: a :class:`PIResult` code; ``products``: sweeps under a policy (operator
+    products) spent in all evaluations (``-1``: not counted, ``"jax-gmres"``).
     """
 
     cost_to_go: Array
@@ -102,11 +114,14 @@ class PISolution(eqx.Module):
     changed_history: Int[Array, " max_iterations"]
     residual: Float[Array, ""]
     result: Int[Array, ""]
+    products: Int[Array, ""]
 
 
 def evaluate_policy(mdp: AbstractMDP, policy, initial=None, *, tolerance: float = 1e-11, restart: int = 40,
                     max_restarts: int = 50):
-    """Cost-to-go of ``policy``: GMRES on ``(I - P_pi) J = c_pi``; returns ``(J, residual)``."""
+    """Cost-to-go of ``policy``: ``jax.scipy.sparse.linalg.gmres`` on ``(I - P_pi) J = c_pi``, stopped
+    at a 2-norm ``tolerance`` of the preconditioned residual; returns ``(J, residual)``
+    (``residual = max |J - T_pi J|``)."""
     zero = mdp.zero_cost_to_go()
     c_pi = mdp.apply_policy(zero, policy)
     x0 = c_pi if initial is None else initial
@@ -126,26 +141,139 @@ def evaluate_policy(mdp: AbstractMDP, policy, initial=None, *, tolerance: float 
     return j, residual
 
 
+def _gmres_cycle(linear, precondition, x, r, r_max, target_max, restart: int):
+    """One cycle of right-preconditioned GMRES(``restart``) for ``linear(x) = b`` from ``x`` with
+    residual ``r = b - linear(x)`` (flat, length n), ``r_max = max |r|``. Modified Gram-Schmidt;
+    Givens rotations give the residual 2-norm after each step; the cycle ends after ``restart``
+    steps, at a breakdown, or once that norm is below ``target_max * |r|_2 / r_max / 2`` (the
+    2-norm at which the max-norm is expected below ``target_max``). Returns ``(x, steps)``."""
+    n, m, dtype = r.shape[0], restart, r.dtype
+    beta = jnp.linalg.norm(r)
+    target = 0.5 * target_max * beta / jnp.maximum(r_max, jnp.finfo(dtype).tiny)
+    basis = jnp.zeros((m + 1, n), dtype).at[0].set(r / jnp.where(beta > 0, beta, 1.0))
+    upper = jnp.zeros((m, m), dtype)  # R of the QR factorisation of the Hessenberg matrix
+    rotations = jnp.zeros((m, 2), dtype)  # (cos, sin)
+    g = jnp.zeros(m + 1, dtype).at[0].set(beta)  # rotated right-hand side; |g[k]| = residual norm
+    eps = jnp.finfo(dtype).eps
+
+    def cond(s):
+        k, _, _, _, g, live = s
+        return (k < m) & live & (jnp.abs(g[k]) > target)
+
+    def step(s):
+        k, basis, upper, rotations, g, _ = s
+        w = linear(precondition(basis[k]))
+        w_norm = jnp.linalg.norm(w)
+
+        def mgs(i, wh):
+            w, h = wh
+            hi = basis[i] @ w
+            return w - hi * basis[i], h.at[i].set(hi)
+
+        w, h = jax.lax.fori_loop(0, k + 1, mgs, (w, jnp.zeros(m + 1, dtype)))
+        hn = jnp.linalg.norm(w)
+        live = hn > eps * w_norm  # else: breakdown, the Krylov space is invariant (exact solution)
+        basis = basis.at[k + 1].set(jnp.where(live, w / jnp.where(live, hn, 1.0), 0.0))
+        h = h.at[k + 1].set(hn)
+
+        def rotate(i, h):
+            c, s_ = rotations[i]
+            return h.at[i].set(c * h[i] + s_ * h[i + 1]).at[i + 1].set(-s_ * h[i] + c * h[i + 1])
+
+        h = jax.lax.fori_loop(0, k, rotate, h)
+        d = jnp.hypot(h[k], h[k + 1])
+        ok = d > 0
+        c, s_ = jnp.where(ok, h[k] / jnp.where(ok, d, 1.0), 1.0), jnp.where(ok, h[k + 1] / jnp.where(ok, d, 1.0), 0.0)
+        rotations = rotations.at[k].set(jnp.stack([c, s_]))
+        h = h.at[k].set(jnp.where(ok, d, 1.0)).at[k + 1].set(0.0)
+        upper = upper.at[:, k].set(h[:m])
+        gk = g[k]
+        g = g.at[k].set(c * gk).at[k + 1].set(-s_ * gk)
+        return k + 1, basis, upper, rotations, g, live & ok
+
+    k, basis, upper, _, g, _ = jax.lax.while_loop(cond, step, (jnp.zeros((), jnp.int32), basis, upper, rotations,
+                                                               g, beta > 0))
+    used = jnp.arange(m) < k
+    upper = jnp.where(used[:, None] & used[None, :], upper, jnp.eye(m, dtype=dtype))
+    y = jax.scipy.linalg.solve_triangular(upper, jnp.where(used, g[:m], 0.0), lower=False)
+    return x + precondition(y @ basis[:m]), k
+
+
+def evaluate_policy_krylov(mdp: AbstractMDP, policy, initial=None, *, tolerance: float = 1e-11,
+                           relative_tolerance: float = 0.0, restart: int = 30, max_restarts: int = 20):
+    """Cost-to-go of ``policy``: restarted, right-preconditioned GMRES on ``(I - P_pi) J = c_pi``
+    (see :func:`_gmres_cycle`), stopped once the Bellman residual ``max |J - T_pi J|`` (checked
+    exactly at every restart) is at most ``max(tolerance, relative_tolerance * residual of
+    initial)``, or after ``max_restarts`` cycles. ``initial``: the start (default ``c_pi``).
+
+    Returns ``(J, residual, products)``: ``products`` counts the sweeps under ``policy``."""
+    zero = mdp.zero_cost_to_go()
+    shape = zero.shape
+    c_pi = mdp.apply_policy(zero, policy)
+    x0 = (c_pi if initial is None else initial).reshape(-1)
+
+    def residual_of(x):
+        return (mdp.apply_policy(x.reshape(shape), policy) - x.reshape(shape)).reshape(-1)
+
+    def linear(v):  # (I - P_pi) v
+        return v - (mdp.apply_policy(v.reshape(shape), policy) - c_pi).reshape(-1)
+
+    apply = mdp.preconditioner(policy)
+    precondition = (lambda r: r) if apply is None else (lambda r: apply(r.reshape(shape)).reshape(-1))
+    r = residual_of(x0)
+    r_max = jnp.max(jnp.abs(r))
+    target = jnp.maximum(tolerance, relative_tolerance * r_max)
+
+    def cond(s):
+        _, _, r_max, cycles, _ = s
+        return (r_max > target) & (cycles < max_restarts)
+
+    def body(s):
+        x, r, r_max, cycles, products = s
+        x, steps = _gmres_cycle(linear, precondition, x, r, r_max, target, restart)
+        r = residual_of(x)
+        return x, r, jnp.max(jnp.abs(r)), cycles + 1, products + steps + 1
+
+    x, _, r_max, _, products = jax.lax.while_loop(cond, body, (x0, r, r_max, jnp.zeros((), jnp.int32),
+                                                               jnp.full((), 2, jnp.int32)))
+    return x.reshape(shape), r_max, products
+
+
 def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: float = 1e-9,
                      tie_tolerance: float = 1e-12, evaluation_tolerance: float = 1e-8, restart: int = 40,
                      max_restarts: int = 50, forcing: float = 0.05, initial_policy=None,
-                     progress=None) -> PISolution:
+                     progress=None, evaluation: str = "krylov") -> PISolution:
     """Solve ``mdp`` by policy iteration (see the module docstring). ``tolerance`` and
     ``evaluation_tolerance`` are in the units of the cost (kg of fuel for hevjax's SDP).
 
-    Each evaluation stops at a GMRES residual of ``max(evaluation_tolerance / 10,
-    forcing * improvement)``: loose while the policy is far from optimal, tight near the end
-    (inexact policy iteration; ``forcing = 0`` evaluates every policy to the tolerance).
+    Each evaluation stops at a residual of ``max(evaluation_tolerance / 10, forcing *
+    improvement)``: loose while the policy is far from optimal, tight near the end (inexact
+    policy iteration; ``forcing = 0`` evaluates every policy to the tolerance). With
+    ``"krylov"`` that residual is ``max |J - T_pi J|``, and the first evaluation (of the
+    initial policy, from ``c_pi``) stops at ``forcing`` times its initial residual; with
+    ``"jax-gmres"`` it is the 2-norm of the preconditioned residual, and the first
+    evaluation is to ``evaluation_tolerance / 10``. ``restart`` and ``max_restarts``: the
+    Krylov dimension of one GMRES cycle and the cycles at most per evaluation.
 
     ``progress``: optional host callback ``progress(iteration, improvement)`` (via
     ``jax.debug.callback``; not under ``vmap``).
     """
+    if evaluation not in EVALUATIONS:
+        raise ValueError(f"evaluation {evaluation!r}; allowed: {', '.join(map(repr, EVALUATIONS))}")
+    krylov = evaluation == "krylov"
+
+    def evaluate(pi, start, tol, relative=0.0):
+        if krylov:
+            return evaluate_policy_krylov(mdp, pi, start, tolerance=tol, relative_tolerance=relative,
+                                          restart=restart, max_restarts=max_restarts)
+        j, res = evaluate_policy(mdp, pi, start, tolerance=tol, restart=restart, max_restarts=max_restarts)
+        return j, res, jnp.full((), -1, jnp.int32)
+
     pi0 = mdp.initial_policy() if initial_policy is None else jnp.asarray(initial_policy, jnp.int32)
-    j0, res0 = evaluate_policy(mdp, pi0, tolerance=evaluation_tolerance * 0.1, restart=restart,
-                               max_restarts=max_restarts)
+    j0, res0, n0 = evaluate(pi0, None, evaluation_tolerance * 0.1, forcing if krylov else 0.0)
     nan = jnp.full(max_iterations, jnp.nan, j0.dtype)
     init = dict(j=j0, pi=pi0, it=jnp.zeros((), jnp.int32), hist=nan, changed=jnp.full(max_iterations, -1, jnp.int32),
-                res=res0, done=jnp.zeros((), bool), code=jnp.int32(PIResult.MAX_ITERATIONS))
+                res=res0, done=jnp.zeros((), bool), code=jnp.int32(PIResult.MAX_ITERATIONS), products=n0)
 
     def cond(s):
         return (~s["done"]) & (s["it"] < max_iterations)
@@ -162,10 +290,9 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
         if progress is not None:
             jax.debug.callback(progress, s["it"] + 1, improvement)
         stable = (improvement <= tolerance) & (changed == 0)
-        j, res = jax.lax.cond(stable, lambda: (s["j"], s["res"]),
-                              lambda: evaluate_policy(mdp, pi, best, tolerance=jnp.maximum(
-                                                          evaluation_tolerance * 0.1, forcing * improvement),
-                                                      restart=restart, max_restarts=max_restarts))
+        j, res, n = jax.lax.cond(stable, lambda: (s["j"], s["res"], jnp.zeros((), jnp.int32)),
+                                 lambda: evaluate(pi, best, jnp.maximum(evaluation_tolerance * 0.1,
+                                                                        forcing * improvement)))
         finite = jnp.all(jnp.isfinite(j))
         eval_ok = res <= evaluation_tolerance
         code = jnp.where(~finite, PIResult.NOT_FINITE,
@@ -173,9 +300,11 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
                                    jnp.where(stable, PIResult.EVALUATION_FAILED, PIResult.MAX_ITERATIONS)))
         return dict(j=j, pi=pi, it=s["it"] + 1, hist=s["hist"].at[s["it"]].set(improvement),
                     changed=s["changed"].at[s["it"]].set(changed), res=res,
-                    done=stable | ~finite, code=code.astype(jnp.int32))
+                    done=stable | ~finite, code=code.astype(jnp.int32),
+                    products=jnp.where(krylov, s["products"] + n, -1).astype(jnp.int32))
 
     s = jax.lax.while_loop(cond, body, init)
     code = jnp.where(jnp.all(jnp.isfinite(j0)) | s["done"], s["code"], PIResult.NOT_FINITE)
     return PISolution(cost_to_go=s["j"], policy=s["pi"], iterations=s["it"], improvement_history=s["hist"],
-                      changed_history=s["changed"], residual=s["res"], result=code.astype(jnp.int32))
+                      changed_history=s["changed"], residual=s["res"], result=code.astype(jnp.int32),
+                      products=s["products"])

@@ -33,6 +33,8 @@ control), so that a grid over the SOC evaluates the drive once per control.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -64,12 +66,18 @@ class Status:
 
 
 class Demand(eqx.Module):
-    """Exogenous input of one step: cycle sample, slope and the imposed gear."""
+    """Exogenous input of one step: cycle sample, slope and the imposed gear.
+
+    ``candidates``: the step's :class:`CandidateTable` when the simulator evaluated it for every
+    step before the loop over time (:meth:`hevjax.AbstractController.step_table`), else ``None``.
+    Derived from the other fields; no physics reads it (see :func:`candidate_table`).
+    """
 
     speed: Float[Array, ""]  # v_k, m/s
     acceleration: Float[Array, ""]  # a_k, m/s^2
     slope: Float[Array, ""]  # rad, > 0 uphill
     gear: Int[Array, ""]  # 0 neutral, 1..n_gears
+    candidates: "CandidateTable | None" = None
 
 
 class PowertrainState(eqx.Module):
@@ -191,9 +199,20 @@ def battery_current(battery: Battery, soc, power):
     where the discriminant is negative (power beyond the pack's limit); the
     current there is the one at the limit, never the square root of ``|.|``.
     """
-    voc = open_circuit_voltage(battery, soc)
-    r = jnp.where(power > 0, interp1d(soc, battery.soc, battery.discharge_resistance),
-                  interp1d(soc, battery.soc, battery.charge_resistance))
+    return _terminal_current(*_battery_curves(battery, soc), power)
+
+
+def _battery_curves(battery: Battery, soc):
+    """``(V_oc, R_discharge, R_charge)`` at ``soc`` (any shape): the three :func:`interp1d` of the pack's
+    curves, with one search of the SOC axis for the three."""
+    curves = jnp.stack([battery.open_circuit_voltage, battery.discharge_resistance, battery.charge_resistance], -1)
+    at = jnp.vectorize(lambda x: interp1d(x, battery.soc, curves), signature="()->(k)")(soc)
+    return at[..., 0], at[..., 1], at[..., 2]
+
+
+def _terminal_current(voc, r_discharge, r_charge, power):
+    """:func:`battery_current` from the pack's curves at the SOC."""
+    r = jnp.where(power > 0, r_discharge, r_charge)
     disc = voc**2 - 4.0 * power * r
     feasible = disc >= 0
     root = jnp.sqrt(jnp.where(feasible, disc, 0.0))
@@ -270,14 +289,17 @@ def drive_stage(params: VehicleParams, control: Control, demand: Demand) -> Driv
     running = on & engaged
     idle = on & ~engaged
     geared_speed = wheel_speed * engine_ratio
-    engine_speed = jnp.where(running, jnp.maximum(geared_speed, en.idle_speed), jnp.where(idle, en.idle_speed, 0.0))
-    t_max = engine_max_torque(params, engine_speed)
+    # the speed of a running engine, and what depends on it alone, are the same for every control
+    # (computed from it, not from engine_speed, they stay per step under a vmap over controls)
+    running_speed = jnp.maximum(geared_speed, en.idle_speed)
+    engine_speed = jnp.where(running, running_speed, jnp.where(idle, en.idle_speed, 0.0))
+    t_max = engine_max_torque(params, running_speed)  # read only where the engine runs
     requested = control.engine_torque
     engine_torque = jnp.where(running, jnp.clip(requested, 0.0, t_max), 0.0)
     saturated = running & (requested > t_max)
     cutoff = (engine_torque <= 0) & (wheel_torque <= 0)
     fuel_rate = jnp.where(idle, en.idle_fuel_rate,
-                          jnp.where(running & ~cutoff, engine_fuel_rate(params, engine_speed, engine_torque), 0.0))
+                          jnp.where(running & ~cutoff, engine_fuel_rate(params, running_speed, engine_torque), 0.0))
 
     # motor path: the rest of the wheel torque, brakes for what the motor cannot absorb
     motor_ratio = tr.motor_coupling_ratio * tr.differential_ratio
@@ -332,8 +354,16 @@ def battery_stage(params: VehicleParams, soc, point: DrivePoint) -> StepResult:
     control: within one fused program XLA (CPU) fuses their elementwise producers back
     into the per-(SOC, control) loops, ``lax.optimization_barrier`` notwithstanding.
     """
+    return _battery_stage(params, soc, point)
+
+
+def _battery_stage(params: VehicleParams, soc, point: DrivePoint, materialise: bool = False) -> StepResult:
+    """:func:`battery_stage`; ``materialise`` (static): the battery current and the SOC-window cuts cross
+    an ``optimization_barrier``, so that XLA computes them once for every consumer (the results of many
+    candidates at once feed several reductions, each of whose fusions would recompute them)."""
     ba = params.battery
-    current, power_ok = battery_current(ba, soc, point.motor_power)
+    voc, r_discharge, r_charge = _battery_curves(ba, soc)
+    current, power_ok = _terminal_current(voc, r_discharge, r_charge, point.motor_power)
     soc_next = soc - soc_derivative_current(ba, current) * params.time_step / ba.capacity
     above = soc_next > ba.soc_max
     curtail = point.regenerating & (~power_ok | above)
@@ -341,6 +371,9 @@ def battery_stage(params: VehicleParams, soc, point: DrivePoint) -> StepResult:
     starved = point.discharging & (soc_next < ba.soc_min)
     cut = curtail | overcharge | starved
     soc_next = jnp.where(cut, soc, soc_next)
+    if materialise:
+        current, power_ok, soc_next, curtail, overcharge, starved, cut = jax.lax.optimization_barrier(
+            (current, power_ok, soc_next, curtail, overcharge, starved, cut))
 
     # int32 throughout (eager ``int32 | weak int64`` crashes this jaxlib; and narrower per element)
     bit, zero = (lambda b: jnp.int32(b)), jnp.int32(0)
@@ -354,7 +387,7 @@ def battery_stage(params: VehicleParams, soc, point: DrivePoint) -> StepResult:
                       motor_speed=point.motor_speed, brake_torque=jnp.where(cut, point.brake_torque_cut,
                                                                             point.brake_torque),
                       motor_power=jnp.where(cut, 0.0, point.motor_power), battery_current=jnp.where(cut, 0.0, current),
-                      open_circuit_voltage=open_circuit_voltage(ba, soc), soc=soc_next, engine_on=point.engine_on,
+                      open_circuit_voltage=voc, soc=soc_next, engine_on=point.engine_on,
                       status=status, engine_saturated=point.engine_saturated,
                       regen_curtailed=curtail,
                       unmet_torque=jnp.where(cut, point.unmet_torque_cut, point.unmet_torque))
@@ -395,6 +428,76 @@ def engine_candidates(params: VehicleParams, demand: Demand, n: int) -> Control:
     exact = jnp.minimum(engine_torque_for_demand(params, demand), t_max).astype(levels.dtype)
     return Control(engine_on=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(n + 1, bool)]),
                    engine_torque=jnp.concatenate([jnp.zeros(1, levels.dtype), levels, exact[None]]))
+
+
+# DrivePoint fields that do not depend on the control: a CandidateTable stores them once per step
+_PER_STEP = ("wheel_torque", "wheel_speed", "motor_speed")
+_NARROW = ("status", "status_cut")  # Status bits of the drive stage: all below 256, stored as uint8
+
+
+def _point_axes(batched):
+    """``vmap`` axes of a :class:`CandidateTable`'s point: ``batched`` for the per-candidate fields."""
+    return DrivePoint(**{f.name: None if f.name in _PER_STEP else batched for f in dataclasses.fields(DrivePoint)})
+
+
+def _candidate(point: DrivePoint, i) -> DrivePoint:
+    """Candidate ``i``'s :class:`DrivePoint` from a point with the axes of :func:`_point_axes`."""
+    return jax.tree_util.tree_map(lambda ax, a: a if ax is None else a[i], _point_axes(True), point,
+                                  is_leaf=lambda ax: ax is None)
+
+
+class CandidateTable(eqx.Module):
+    """The SOC-independent part of one step for every candidate of :func:`engine_candidates`.
+
+    ``controls``: the candidates (leading axis ``n_torques + 2``); ``point``: their
+    :func:`drive_stage` (the wheel torque and speed and the motor speed, the same for every
+    candidate, stored once; the Status bits as uint8); ``impossible``: the full-torque candidate
+    leaves the demand unmet (:func:`hevjax._control.demand_impossible`). With it, a candidate's
+    step at any SOC is :func:`battery_stage` alone (:meth:`results`): the simulator evaluates the
+    table for blocks of steps before the loop over time, vectorised over steps and candidates, and
+    the loop only finishes the step of each candidate at the SOC it reached (see
+    :func:`battery_stage` on why the table must cross a loop boundary to be evaluated once).
+    """
+
+    controls: Control
+    point: DrivePoint
+    impossible: Bool[Array, ""]
+    n_torques: int = eqx.field(static=True)
+
+    @classmethod
+    def build(cls, params: VehicleParams, demand: Demand, n_torques: int) -> "CandidateTable":
+        """The table of one step (``n_torques`` static), whatever ``demand.candidates`` holds."""
+        controls = engine_candidates(params, demand, n_torques)
+        point = jax.vmap(drive_stage, in_axes=(None, 0, None), out_axes=_point_axes(0))(params, controls, demand)
+        impossible = (battery_stage(params, params.soc_target, _candidate(point, n_torques)).status & Status.DEMAND_UNMET) != 0
+        point = eqx.tree_at(lambda p: [getattr(p, k) for k in _NARROW], point,
+                            [getattr(point, k).astype(jnp.uint8) for k in _NARROW])
+        return cls(controls=controls, point=point, impossible=impossible, n_torques=n_torques)
+
+    def drive_points(self) -> DrivePoint:
+        """The candidates' :class:`DrivePoint` as :func:`drive_stage` gives it (per-candidate
+        fields with the leading candidate axis, the per-step ones scalar)."""
+        return eqx.tree_at(lambda p: [getattr(p, k) for k in _NARROW], self.point,
+                           [getattr(self.point, k).astype(jnp.int32) for k in _NARROW])
+
+    def results(self, params: VehicleParams, soc) -> StepResult:
+        """:func:`step` of every candidate from SOC ``soc``: :func:`evaluate_candidates` at a state of that
+        SOC (leading candidate axis), from the stored drive stage."""
+        return jax.vmap(lambda p: _battery_stage(params, soc, p, materialise=True), in_axes=(_point_axes(0),))(
+            self.drive_points())
+
+    def result(self, params: VehicleParams, soc, i) -> StepResult:
+        """:func:`step` of candidate ``i`` (static or traced) from SOC ``soc``."""
+        return battery_stage(params, soc, _candidate(self.drive_points(), i))
+
+
+def candidate_table(params: VehicleParams, demand: Demand, n_torques: int) -> CandidateTable:
+    """The :class:`CandidateTable` of the step: ``demand.candidates`` when it holds the table of
+    ``n_torques`` (static) grid torques (precomputed by the simulator), else built here."""
+    table = demand.candidates
+    if isinstance(table, CandidateTable) and table.n_torques == n_torques:
+        return table
+    return CandidateTable.build(params, demand, n_torques)
 
 
 def candidate_count(n: int) -> int:

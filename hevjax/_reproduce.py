@@ -107,7 +107,8 @@ def reproduce(out_dir, *, progress=print) -> dict:
     from ._cycles import load_random100
     from ._driveability import with_driveability
     from ._generate import reference_driver_model
-    from ._optimal import ECMS, default_ecms_factor, match_psi
+    from ._derived import cached_ecms_factor
+    from ._optimal import ECMS, match_psi
     from ._params import load_vehicle
     from ._sdp import SDP, sdp_grid, sdp_solve
     from ._simulate import simulate, simulate_per_cycle, stack_controllers
@@ -175,7 +176,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
 
     # --- ECMS calibration (3.2.2) --------------------------------------------------------------
     log("ECMS: k_p x psi grid ...")
-    s0 = default_ecms_factor(params)
+    s0 = cached_ecms_factor(params)[0]
     psis = sorted(set(BETAS) | {ECMS_PSI_CAL})
     ecms_grid = calibrate_ecms(params, cycles, ECMS_KPS, psis, s0=s0)
     table = {(r["kp"], r["psi_kg_per_event"]): r for r in ecms_grid}

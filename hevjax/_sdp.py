@@ -30,6 +30,7 @@ its least-violating one (the smallest SOC overshoot), and such states are counte
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
@@ -42,6 +43,7 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._cache import cache_dir  # noqa: F401 -- where solved maps are cached (re-exported)
 from ._artefact import (BOOL, FLOAT, INT, STR, ArtefactError, CacheWarning, Field, increasing, load_npz, one_of,
                         save_npz, warn_invalid_cache, within)
 from ._control import AbstractController, EngineConstraint, admissible, feasible_control
@@ -61,8 +63,12 @@ from ._powertrain import (
 )
 
 MAP_FORMAT = "hevjax.SDPMap/3"  # /2: the candidates include the exact-demand torque; /3: a content checksum
-SDP_GMRES_RESTART = 40  # Krylov dimension of one GMRES cycle in a policy evaluation
-SDP_GMRES_CYCLES = 6  # GMRES cycles at most per evaluation
+SDP_EVALUATION = "krylov"  # policy evaluation of sdp_solve (hevjax._policy_iteration.EVALUATIONS)
+SDP_KRYLOV_RESTART = 30  # "krylov": Krylov dimension of one GMRES cycle in a policy evaluation
+SDP_KRYLOV_CYCLES = 20  # "krylov": GMRES cycles at most per evaluation
+SDP_GMRES_RESTART = 40  # "jax-gmres" (the method before issue 17): Krylov dimension of one cycle
+SDP_GMRES_CYCLES = 6  # "jax-gmres": GMRES cycles at most per evaluation
+SDP_SOLVER = f"policy-iteration/{SDP_EVALUATION}/{SDP_KRYLOV_RESTART}x{SDP_KRYLOV_CYCLES}"  # in the map cache key
 
 
 class SDPGrid(eqx.Module):
@@ -202,7 +208,8 @@ def stage_tables(params, grid: SDPGrid, n_torques: int) -> StageTables:
 class HybridSDP(AbstractMDP):
     """The SDP of the module docstring as an :class:`~hevjax.AbstractMDP` on ``grid.shape``
     (``e`` last: 0 off, 1 on). ``alpha`` [kg per unit SOC^2], ``beta`` [kg per event]
-    are array leaves: ``jax.vmap`` over them solves a batch of maps."""
+    are array leaves: ``jax.vmap`` over them solves a batch of maps. ``coarse``: the coarse
+    space of :meth:`preconditioner` (``"constant"`` or ``"linear"`` in the SOC)."""
 
     tables: StageTables
     soc_grid: Float[Array, " nx"]
@@ -217,6 +224,7 @@ class HybridSDP(AbstractMDP):
     exogenous_inverse: Float[Array, "nva nva"]  # (I - P_va)^-1
     alpha: Float[Array, ""]
     beta: Float[Array, ""]
+    coarse: str = eqx.field(static=True, default="constant")
 
     def zero_cost_to_go(self):
         return jnp.zeros(self.soc_grid.shape + self.stopped.shape + (2,), self.tables.fuel.dtype)
@@ -270,10 +278,37 @@ class HybridSDP(AbstractMDP):
         return jnp.where(ok, fuel + terminal + cont + event, jnp.inf)
 
     def preconditioner(self, policy):
+        """Two-level preconditioner for GMRES, of the kind ``coarse`` names: the residual passes
+        unchanged but for its projection on a coarse space of functions of ``(v, a)``, where the
+        problem is solved exactly.
+
+        ``"constant"`` (default): functions constant in the SOC and the engine state. Every
+        policy maps them by the driver chain alone (the SOC interpolation keeps constants and
+        the chain does not depend on the SOC or the control), so the coarse operator is
+        ``I - P_va`` for every policy and its inverse is precomputed (:func:`build_sdp`): one
+        product with a 1 419 x 1 419 matrix per application, nothing to factorise per policy.
+
+        ``"linear"`` (the preconditioner before issue 17): constant or linear in the SOC; see
+        :meth:`linear_preconditioner`."""
+        if self.coarse == "linear":
+            return self.linear_preconditioner(policy)
+        if self.coarse != "constant":
+            raise ValueError(f"coarse {self.coarse!r}; allowed: 'constant', 'linear'")
+        nv, na = self.stopped.shape
+        inverse = self.exogenous_inverse
+
+        def apply(r):
+            r0 = r.mean(axis=(0, 3)).reshape(-1)
+            return r + (inverse @ r0 - r0).reshape(1, nv, na, 1)
+
+        return apply
+
+    def linear_preconditioner(self, policy):
         """Two-level preconditioner for GMRES. Coarse space: functions of ``(v, a)`` that are
         constant or linear in the SOC and equal for both engine states, where the policy's
         operator is known in closed form (the driver chain ``P_va`` times the mean SOC drift
-        per ``(v, a)``): the coarse problem is solved exactly, the rest passes unchanged."""
+        per ``(v, a)``): the coarse problem is solved exactly (an LU factorisation of a
+        1 419 x 1 419 matrix per policy), the rest passes unchanged."""
         nv, na = self.stopped.shape
         xs = self.soc_grid
         sigma = jnp.sqrt(jnp.mean((xs - xs.mean()) ** 2))
@@ -390,23 +425,47 @@ def _map_from_solution(params, model, grid, tables, sol: PISolution, alpha, beta
                   vehicle_fingerprint=fingerprint(params), model_fingerprint=fingerprint(model))
 
 
+def sdp_policy_iteration(mdp: HybridSDP, *, evaluation: str = SDP_EVALUATION, max_iterations: int = 40,
+                         tolerance: float = 1e-6, initial_policy=None, progress=None) -> PISolution:
+    """:func:`hevjax.policy_iteration` on the SDP with the settings of :func:`sdp_solve`:
+    evaluation residual at most ``max(10 tolerance, 1e-8)`` at the end; ``evaluation``
+    ``"krylov"`` (default: hevjax's GMRES stopped on the max-norm Bellman residual,
+    :data:`SDP_KRYLOV_RESTART` x :data:`SDP_KRYLOV_CYCLES`, the ``"constant"`` coarse space)
+    or ``"jax-gmres"`` (the solver before issue 17: ``jax.scipy`` GMRES,
+    :data:`SDP_GMRES_RESTART` x :data:`SDP_GMRES_CYCLES`, the ``"linear"`` coarse space)."""
+    if evaluation == "jax-gmres":
+        mdp, restart, cycles = dataclasses.replace(mdp, coarse="linear"), SDP_GMRES_RESTART, SDP_GMRES_CYCLES
+    elif evaluation == "krylov":
+        mdp, restart, cycles = dataclasses.replace(mdp, coarse="constant"), SDP_KRYLOV_RESTART, SDP_KRYLOV_CYCLES
+    else:
+        raise ValueError(f"evaluation {evaluation!r}; allowed: 'krylov', 'jax-gmres'")
+    return policy_iteration(mdp, max_iterations=max_iterations, tolerance=tolerance, restart=restart,
+                            max_restarts=cycles, evaluation_tolerance=max(10 * tolerance, 1e-8),
+                            initial_policy=initial_policy, progress=progress, evaluation=evaluation)
+
+
 def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = None, *, alpha=10.0, beta=5e-4,
               n_torques: int = 21, max_iterations: int = 40, tolerance: float = 1e-6, batch_mode: str = "sequential",
-              progress=None, memory_limit_gb: float | None = None):
+              progress=None, memory_limit_gb: float | None = None, evaluation: str = SDP_EVALUATION):
     """Solve the SDP for one ``(alpha, beta)`` or a batch of them (1-D sequences, broadcast).
 
     The stage tables and the driver chain are built once; policy iteration is compiled
     once (alpha and beta are traced). A batch runs ``"sequential"``-ly, each solve
     warm-started from the previous policy (fastest on a CPU), or as one ``"vmap"``-ed call.
     ``tolerance``: the cost improvement (kg) at which policy iteration stops.
+    ``evaluation``: the policy-evaluation method (:func:`sdp_policy_iteration`).
 
     Before anything is allocated the memory the grid needs is estimated and checked against
     ``memory_limit_gb`` (default ``$HEVJAX_MEMORY_LIMIT_GB`` or 8 GiB; :mod:`hevjax._limits`).
 
     Returns ``(maps, info)``: an :class:`SDPMap` (a list for a batch); ``info`` holds
-    ``build_s``, ``solve_s`` (compilation included), ``states``, ``controls``, ``fallback_states``.
+    ``build_s``, ``solve_s`` (compilation included), ``states``, ``controls``, ``fallback_states``,
+    ``evaluation`` and ``products`` (sweeps under a policy, per map; -1 where not counted).
     """
     import time
+
+    if evaluation not in ("krylov", "jax-gmres"):
+        raise ValueError(f"evaluation {evaluation!r}; allowed: 'krylov', 'jax-gmres'")
 
     if model is None:
         from ._generate import reference_driver_model
@@ -433,9 +492,8 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
 
     def one(m, a, b, pi0):  # the problem is an argument, not a constant baked into the program
         m = eqx.tree_at(lambda m: (m.alpha, m.beta), m, (a, b))
-        return policy_iteration(m, max_iterations=max_iterations, tolerance=tolerance, restart=SDP_GMRES_RESTART,
-                                max_restarts=SDP_GMRES_CYCLES, evaluation_tolerance=max(10 * tolerance, 1e-8),
-                                initial_policy=pi0, progress=None if batch else progress)
+        return sdp_policy_iteration(m, evaluation=evaluation, max_iterations=max_iterations, tolerance=tolerance,
+                                    initial_policy=pi0, progress=None if batch else progress)
 
     t1 = time.perf_counter()
     dtype = grid.soc.dtype
@@ -458,7 +516,8 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
     solve_s = time.perf_counter() - t1
     maps = [_map_from_solution(params, model, grid, tables, s, a, b, n_torques) for s, a, b in zip(sols, a_arr, b_arr)]
     info = dict(build_s=build_s, solve_s=solve_s, states=int(np.prod(grid.shape)), controls=candidate_count(n_torques),
-                fallback_states=int(np.asarray(tables.fallback).sum()))
+                fallback_states=int(np.asarray(tables.fallback).sum()), evaluation=evaluation,
+                products=[int(s.products) for s in sols])
     return (maps if batch else maps[0]), info
 
 
@@ -522,19 +581,18 @@ def load_sdp_map(path: "str | os.PathLike", params=None, model: DriverModel | No
     return m
 
 
-def cache_dir() -> str:
-    """Where solved default maps are cached: ``$HEVJAX_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/hevjax``, else ``~/.cache/hevjax``."""
-    d = os.environ.get("HEVJAX_CACHE_DIR")
-    if not d:
-        d = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "hevjax")
-    return d
+def _map_cache_key(params, spec, model: DriverModel) -> str:
+    """16 hex digits naming the cache entry of :func:`cached_sdp_map`."""
+    return hashlib.sha256(repr((fingerprint(params), fingerprint(model), MAP_FORMAT, SDP_SOLVER, spec.alpha, spec.beta,
+                                spec.soc_points, spec.speed_step, spec.acceleration_step, spec.acceleration_limit,
+                                spec.torques)).encode()).hexdigest()[:16]
 
 
 def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress=None) -> tuple[SDPMap, str, bool]:
     """The map for ``params`` and an :class:`~hevjax._config.SdpSpec` (default: the shipped
     strategy config), solved on first use and cached, keyed by the fingerprints of the
-    vehicle, the driver model, the grid and the weights. Returns ``(map, path, was_cached)``.
+    vehicle, the driver model, the map format, the solver (:data:`SDP_SOLVER`: maps of another
+    solving method are not reused), the grid and the weights. Returns ``(map, path, was_cached)``.
 
     A cache entry that cannot be read or fails the checks of :func:`load_sdp_map` is a miss
     with a :class:`~hevjax._artefact.CacheWarning`; one solved for other fingerprints is a
@@ -547,10 +605,7 @@ def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress
         from ._generate import reference_driver_model
 
         model = reference_driver_model()
-    key = hashlib.sha256(repr((fingerprint(params), fingerprint(model), MAP_FORMAT, spec.alpha, spec.beta,
-                               spec.soc_points, spec.speed_step, spec.acceleration_step, spec.acceleration_limit,
-                               spec.torques)).encode()).hexdigest()[:16]
-    path = os.path.join(cache_dir(), f"sdp-{key}.npz")
+    path = os.path.join(cache_dir(), f"sdp-{_map_cache_key(params, spec, model)}.npz")
     if os.path.exists(path):
         try:
             m = load_sdp_map(path)

@@ -16,6 +16,17 @@ With more than one JAX device each of them shards its batch over the devices
 dummy cycles, or for a sweep with at least as many settings as devices the
 sweep axis; the padding is dropped from the result. With one device they are
 plain jitted calls.
+
+Step tables (issue 17): what a controller evaluates at a step that depends on neither
+the powertrain state nor its own (:meth:`~hevjax.AbstractController.step_table`: the
+drive stage of its candidates) is evaluated for a block of steps at once, vectorised
+over steps and candidates, then the loop over the block's steps reads it from
+``demand.candidates``. Blocks hold about :data:`BLOCK_BYTES` of tables over the cycles
+of a call; the tables depend on the cycle alone, so sweeps over settings or initial
+SOCs evaluate them once. A controller that returns a :class:`~hevjax._control.Decision`
+hands over the chosen control's step with it, and the simulator does not evaluate it
+again. ``precompute=False`` turns both off (the behaviour before issue 17, for
+benchmarks); the results agree to rounding.
 """
 
 from __future__ import annotations
@@ -26,11 +37,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._control import AbstractController
+from ._control import AbstractController, Decision
 from ._cycles import CycleBatch
-from ._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, dwell_bin, pathway_energies
+from ._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, pathway_energies
 from ._params import VehicleParams
-from ._powertrain import PowertrainState, Status, StepResult, cycle_demand, mean_speed, step
+from ._programs import cached_program
+from ._powertrain import Demand, PowertrainState, Status, StepResult, cycle_demand, mean_speed, step
 from ._sharding import (
     leading_size,
     pad_cycles,
@@ -79,7 +91,27 @@ class Solution(eqx.Module):
     mask: Bool[Array, "batch n_steps"]
 
 
-def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory):
+def _table_bytes(params, controller, demand) -> int:
+    """Bytes of the controller's :meth:`~hevjax.AbstractController.step_table` for one step (0: none)."""
+    one = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), demand)
+    table = jax.eval_shape(lambda d: controller.step_table(params, d), one)
+    return sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(table))
+
+
+def _block_steps(n: int, table_bytes: int, lanes: int) -> int:
+    """Steps per block of precomputed step tables: about :data:`BLOCK_BYTES` of tables over the ``lanes``
+    cycles of a call (a block's tables stay in cache), between :data:`BLOCK_STEPS` and ``n``."""
+    lo, hi = BLOCK_STEPS
+    return int(min(n, max(lo, min(hi, BLOCK_BYTES // max(1, table_bytes * lanes)))))
+
+
+BLOCK_BYTES = 2 * 2**20
+BLOCK_STEPS = (4, 256)
+_SUMS = ("fuel", "distance", "on_time")  # the float totals, then the pathway energies
+_COUNTS = ("events", "short", "unmet", "infeasible", "saturated")  # the counts, then the dwell histogram
+
+
+def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory, precompute=True, lanes=1):
     demand = cycle_demand(params, speed, slope)
     n = speed.shape[0] - 1
     valid = jnp.arange(n) < n_steps
@@ -88,16 +120,20 @@ def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory):
     zero_i = jnp.zeros((), jnp.int32)
     soc0 = jnp.asarray(soc0, zero.dtype)
     state0 = PowertrainState(soc=soc0, engine_on=jnp.zeros((), bool))
-    acc0 = dict(fuel=zero, distance=zero, soc_min=soc0, soc_max=soc0, events=zero_i, last_event=zero_i - 1,
-                dwell=jnp.zeros(len(DWELL_BIN_EDGES_S) - 1, jnp.int32), short=zero_i, on_time=zero,
-                unmet=zero_i, infeasible=zero_i, saturated=zero_i, status=zero_i,
-                pathway={k: zero for k in PATHWAY_KEYS})
+    # the running totals, packed so that a step updates each kind in one operation (bit for bit the
+    # sums of before): floats added, counts added, the SOC range, the OR of the Status bits
+    n_bins = len(DWELL_BIN_EDGES_S) - 1
+    acc0 = dict(sums=jnp.zeros(len(_SUMS) + len(PATHWAY_KEYS), zero.dtype),
+                counts=jnp.zeros(len(_COUNTS) + n_bins, jnp.int32), soc_min=soc0, soc_max=soc0,
+                last_event=zero_i - 1, status=zero_i)
+    edges = jnp.asarray(DWELL_BIN_EDGES_S[1:-1], zero.dtype)
 
     def body(carry, x):
         state, cstate, acc = carry
         d, ok, k = x
         control, cstate_new = controller.step(params, state, cstate, d)
-        r = step(params, state, control, d)
+        # a Decision carries its step, evaluated while the controller chose it (hevjax._control.Decision)
+        r = control.result if precompute and isinstance(control, Decision) else step(params, state, control, d)
         new = PowertrainState(soc=r.soc, engine_on=r.engine_on)
         keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
         state_next = jax.tree_util.tree_map(keep, new, state)
@@ -107,60 +143,91 @@ def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory):
         dwell_s = (k - acc["last_event"]).astype(zero.dtype) * dt
         counted = event & (acc["last_event"] >= 0)
         energies = pathway_energies(params, d, r)
-        acc = dict(fuel=acc["fuel"] + jnp.where(ok, r.fuel, 0.0),
-                   distance=acc["distance"] + jnp.where(ok, mean_speed(params, d) * dt, 0.0),
+        step_sums = jnp.stack([r.fuel, mean_speed(params, d) * dt, jnp.where(r.engine_on, dt, 0.0)]
+                              + [energies[key] for key in PATHWAY_KEYS])
+        dwell_bin = jnp.sum(dwell_s >= edges)  # = hevjax._metrics.dwell_bin, without a loop
+        step_counts = jnp.concatenate([
+            jnp.stack([event.astype(jnp.int32), (counted & (dwell_s < SHORT_DWELL_S)).astype(jnp.int32),
+                       oki * ((r.status & Status.DEMAND_UNMET) != 0), oki * (r.status != 0),
+                       oki * r.engine_saturated]),
+            counted.astype(jnp.int32) * (jnp.arange(n_bins) == dwell_bin)])
+        acc = dict(sums=acc["sums"] + jnp.where(ok, step_sums, 0.0), counts=acc["counts"] + step_counts,
                    soc_min=jnp.minimum(acc["soc_min"], state_next.soc),
                    soc_max=jnp.maximum(acc["soc_max"], state_next.soc),
-                   events=acc["events"] + event.astype(jnp.int32),
                    last_event=jnp.where(event, k, acc["last_event"]),
-                   dwell=acc["dwell"].at[dwell_bin(dwell_s)].add(counted.astype(jnp.int32)),
-                   short=acc["short"] + (counted & (dwell_s < SHORT_DWELL_S)).astype(jnp.int32),
-                   on_time=acc["on_time"] + jnp.where(ok & r.engine_on, dt, 0.0),
-                   unmet=acc["unmet"] + oki * ((r.status & Status.DEMAND_UNMET) != 0),
-                   infeasible=acc["infeasible"] + oki * (r.status != 0),
-                   saturated=acc["saturated"] + oki * r.engine_saturated,
-                   status=acc["status"] | jnp.where(ok, r.status, 0),
-                   pathway={key: acc["pathway"][key] + jnp.where(ok, energies[key], 0.0) for key in PATHWAY_KEYS})
+                   status=acc["status"] | jnp.where(ok, r.status, 0))
         return (state_next, cstate_next, acc), (r if trajectory else None)
 
-    xs = (demand, valid, jnp.arange(n, dtype=jnp.int32))
-    (state, cstate, acc), traj = jax.lax.scan(body, (state0, controller.init(params), acc0), xs)
-    summary = Summary(fuel=acc["fuel"], distance=acc["distance"], duration=n_steps * dt, soc_initial=soc0,
+    carry0 = (state0, controller.init(params), acc0)
+    table_bytes = _table_bytes(params, controller, demand) if precompute else 0
+    if table_bytes == 0:  # nothing precomputed: each step builds what it needs
+        xs = (demand, valid, jnp.arange(n, dtype=jnp.int32))
+        (state, cstate, acc), traj = jax.lax.scan(body, carry0, xs)
+    else:
+        # blocks of steps: the step tables of a block at once (vectorised over steps and candidates),
+        # then the loop over the block's steps reads them (they cross the inner loop's boundary, so
+        # they are evaluated once; see hevjax.battery_stage)
+        steps = _block_steps(n, table_bytes, lanes)
+        n_blocks = -(-n // steps)
+        steps = -(-n // n_blocks)  # the same number of blocks, the least padding
+        extra = n_blocks * steps - n
+
+        def blocked(a):
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)]) if extra else a
+            return a.reshape((n_blocks, steps) + a.shape[1:])
+
+        padded = jnp.arange(n_blocks * steps, dtype=jnp.int32)  # padding: masked steps (k >= n >= n_steps)
+
+        def outer(carry, x):
+            d, k = x
+            tables = jax.vmap(controller.step_table, in_axes=(None, 0))(params, d)
+            d = Demand(speed=d.speed, acceleration=d.acceleration, slope=d.slope, gear=d.gear, candidates=tables)
+            return jax.lax.scan(body, carry, (d, k < n_steps, k))
+
+        (state, cstate, acc), traj = jax.lax.scan(outer, carry0, (jax.tree_util.tree_map(blocked, demand),
+                                                                  padded.reshape(n_blocks, steps)))
+        traj = jax.tree_util.tree_map(lambda a: a.reshape((n_blocks * steps,) + a.shape[2:])[:n], traj)
+    sums = dict(zip(_SUMS + PATHWAY_KEYS, acc["sums"]))
+    counts = dict(zip(_COUNTS, acc["counts"]))
+    summary = Summary(fuel=sums["fuel"], distance=sums["distance"], duration=n_steps * dt, soc_initial=soc0,
                       soc_final=state.soc, soc_min=acc["soc_min"], soc_max=acc["soc_max"],
-                      engine_events=acc["events"], dwell_histogram=acc["dwell"], short_dwells=acc["short"],
-                      engine_on_time=acc["on_time"], unmet_steps=acc["unmet"], infeasible_steps=acc["infeasible"],
-                      saturated_steps=acc["saturated"], status=acc["status"], pathway=acc["pathway"],
+                      engine_events=counts["events"], dwell_histogram=acc["counts"][len(_COUNTS):],
+                      short_dwells=counts["short"], engine_on_time=sums["on_time"], unmet_steps=counts["unmet"],
+                      infeasible_steps=counts["infeasible"], saturated_steps=counts["saturated"],
+                      status=acc["status"], pathway={key: sums[key] for key in PATHWAY_KEYS},
                       rules=controller.rule_counts(cstate))
     return summary, traj, valid
 
 
-def _run(params, controller, cycles, trajectory, initial_soc, per_cycle=False):
+def _run(params, controller, cycles, trajectory, initial_soc, per_cycle=False, precompute=True):
     params = controller.prepare(params)
     soc0 = params.soc_initial if initial_soc is None else initial_soc
     soc0 = jnp.broadcast_to(jnp.asarray(soc0, params.soc_initial.dtype), cycles.n_steps.shape)
-    summary, traj, mask = jax.vmap(_simulate_one, in_axes=(None, 0 if per_cycle else None, 0, 0, 0, 0, None))(
-        params, controller, cycles.speed, cycles.slope, cycles.n_steps, soc0, trajectory)
+    one = lambda *a: _simulate_one(*a, trajectory, precompute, cycles.n_steps.shape[0])  # noqa: E731
+    summary, traj, mask = jax.vmap(one, in_axes=(None, 0 if per_cycle else None, 0, 0, 0, 0))(
+        params, controller, cycles.speed, cycles.slope, cycles.n_steps, soc0)
     return Solution(summary=summary, trajectory=traj, mask=mask)
 
 
-@eqx.filter_jit
-def _simulate(params, controller, cycles, trajectory=False, initial_soc=None):
-    return _run(params, controller, cycles, trajectory, initial_soc)
+@cached_program
+def _simulate(params, controller, cycles, trajectory=False, initial_soc=None, precompute=True):
+    return _run(params, controller, cycles, trajectory, initial_soc, precompute=precompute)
 
 
-@eqx.filter_jit
-def _simulate_per_cycle(params, controllers, cycles, trajectory=False, initial_soc=None):
-    return _run(params, controllers, cycles, trajectory, initial_soc, per_cycle=True)
+@cached_program
+def _simulate_per_cycle(params, controllers, cycles, trajectory=False, initial_soc=None, precompute=True):
+    return _run(params, controllers, cycles, trajectory, initial_soc, per_cycle=True, precompute=precompute)
 
 
-@eqx.filter_jit
-def _simulate_sweep(params, controllers, cycles, initial_soc=None):
-    return jax.vmap(lambda c: _run(params, c, cycles, False, initial_soc))(controllers)
+@cached_program
+def _simulate_sweep(params, controllers, cycles, initial_soc=None, precompute=True):
+    return jax.vmap(lambda c: _run(params, c, cycles, False, initial_soc, precompute=precompute))(controllers)
 
 
-@eqx.filter_jit
-def _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle=False):
-    return jax.vmap(lambda s: _run(params, controller, cycles, False, s, per_cycle))(jnp.asarray(initial_socs))
+@cached_program
+def _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle=False, precompute=True):
+    return jax.vmap(lambda s: _run(params, controller, cycles, False, s, per_cycle, precompute))(
+        jnp.asarray(initial_socs))
 
 
 def _on_cycle_axis(mesh, cycles, controller, per_cycle, initial_soc):
@@ -191,7 +258,7 @@ def _check_initial_soc(params, initial_soc) -> None:
 
 
 def simulate(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
-             trajectory: bool = False, initial_soc=None, *, devices=None) -> Solution:
+             trajectory: bool = False, initial_soc=None, *, devices=None, precompute: bool = True) -> Solution:
     """Run ``controller`` on every cycle of ``cycles``; one compilation per shape.
 
     ``trajectory`` (static) also returns every step's :class:`StepResult`, shape
@@ -201,63 +268,74 @@ def simulate(params: VehicleParams, controller: AbstractController, cycles: Cycl
     ``1``: none; see :func:`hevjax._sharding.resolve_devices`). With several devices the batch
     is padded with dummy cycles to a multiple of their count and the padding is dropped from
     the result; with one device the call is a plain jitted call.
+    ``precompute`` (static): evaluate the controller's step tables
+    (:meth:`~hevjax.AbstractController.step_table`: the drive stage of its candidates) for blocks
+    of steps before the loop over time (the default), or, with ``False``, inside the loop, one
+    step at a time, as before they existed: the same results, for benchmarks.
     """
     _check_initial_soc(params, initial_soc)
     mesh = sharding_mesh(devices, params, controller, cycles, initial_soc)
     if mesh is None:
-        return _simulate(params, controller, cycles, trajectory, initial_soc)
+        return _simulate(params, controller, cycles, trajectory, initial_soc, precompute)
     n, cycles, controller, initial_soc = _on_cycle_axis(mesh, cycles, controller, False, initial_soc)
-    return unpad(_simulate(replicate(params, mesh), controller, cycles, trajectory, initial_soc), n, axis=0)
+    return unpad(_simulate(replicate(params, mesh), controller, cycles, trajectory, initial_soc, precompute), n,
+                 axis=0)
 
 
 def simulate_per_cycle(params: VehicleParams, controllers: AbstractController, cycles: CycleBatch,
-                       trajectory: bool = False, initial_soc=None, *, devices=None) -> Solution:
+                       trajectory: bool = False, initial_soc=None, *, devices=None,
+                       precompute: bool = True) -> Solution:
     """Like :func:`simulate`, with one controller per cycle: every array leaf of ``controllers``
     carries the cycle axis (a co-state per cycle, a replayed control sequence per cycle).
-    ``devices``: as :func:`simulate` (padding repeats the last cycle's controller)."""
+    ``devices``, ``precompute``: as :func:`simulate` (padding repeats the last cycle's controller)."""
     _check_initial_soc(params, initial_soc)
     mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
     if mesh is None:
-        return _simulate_per_cycle(params, controllers, cycles, trajectory, initial_soc)
+        return _simulate_per_cycle(params, controllers, cycles, trajectory, initial_soc, precompute)
     n, cycles, controllers, initial_soc = _on_cycle_axis(mesh, cycles, controllers, True, initial_soc)
-    sol = _simulate_per_cycle(replicate(params, mesh), controllers, cycles, trajectory, initial_soc)
+    sol = _simulate_per_cycle(replicate(params, mesh), controllers, cycles, trajectory, initial_soc, precompute)
     return unpad(sol, n, axis=0)
 
 
 def simulate_sweep(params: VehicleParams, controllers: AbstractController, cycles: CycleBatch,
-                   initial_soc=None, *, devices=None) -> Solution:
+                   initial_soc=None, *, devices=None, precompute: bool = True) -> Solution:
     """Run a batch of controllers (every array leaf with a leading sweep axis) on every cycle.
 
     Summary leaves get shape ``(sweep, batch)``. Build the batch with :func:`stack_controllers`.
     ``devices``: as :func:`simulate`; with at least as many settings as devices the sweep axis
     is sharded (padded by repeating the last setting), otherwise the cycle axis.
+    ``precompute``: as :func:`simulate` (the step tables do not depend on the settings' arrays and
+    are not batched over them).
     """
     _check_initial_soc(params, initial_soc)
     mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
     if mesh is None:
-        return _simulate_sweep(params, controllers, cycles, initial_soc)
+        return _simulate_sweep(params, controllers, cycles, initial_soc, precompute)
     m = leading_size(controllers)
     if m >= mesh.size:
         size = padded_size(m, mesh.size)
         sol = _simulate_sweep(replicate(params, mesh), shard_leading(pad_leading(controllers, size), mesh),
-                              replicate(cycles, mesh), replicate(initial_soc, mesh))
+                              replicate(cycles, mesh), replicate(initial_soc, mesh), precompute)
         return unpad(sol, m, axis=0)
     n, cycles, controllers, initial_soc = _on_cycle_axis(mesh, cycles, controllers, False, initial_soc)
-    return unpad(_simulate_sweep(replicate(params, mesh), controllers, cycles, initial_soc), n, axis=1)
+    return unpad(_simulate_sweep(replicate(params, mesh), controllers, cycles, initial_soc, precompute), n, axis=1)
 
 
 def simulate_initial_soc(params: VehicleParams, controller: AbstractController, cycles: CycleBatch,
-                         initial_socs, per_cycle: bool = False, *, devices=None) -> Solution:
+                         initial_socs, per_cycle: bool = False, *, devices=None,
+                         precompute: bool = True) -> Solution:
     """Run ``controller`` from each initial SOC of ``initial_socs`` (shape ``(runs,)``); summaries ``(runs, batch)``.
 
     ``per_cycle`` (static): the controller carries one set of parameters per cycle (leading axis).
-    ``devices``: as :func:`simulate` (the cycle axis is sharded)."""
+    ``devices``: as :func:`simulate` (the cycle axis is sharded). ``precompute``: as :func:`simulate`
+    (the step tables do not depend on the SOC and are evaluated once for every run)."""
     _check_initial_soc(params, initial_socs)
     mesh = sharding_mesh(devices, params, controller, cycles, initial_socs)
     if mesh is None:
-        return _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle)
+        return _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle, precompute)
     n, cycles, controller, _ = _on_cycle_axis(mesh, cycles, controller, per_cycle, None)
-    sol = _simulate_initial_soc(replicate(params, mesh), controller, cycles, replicate(initial_socs, mesh), per_cycle)
+    sol = _simulate_initial_soc(replicate(params, mesh), controller, cycles, replicate(initial_socs, mesh), per_cycle,
+                                precompute)
     return unpad(sol, n, axis=1)
 
 

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 
 from ._control import AbstractController, Heuristic, Thermal
 from ._generate import KINDS, classify
-from ._optimal import ECMS, PMP, Replay, default_ecms_factor, dp_solve_cycles, pmp_solve
+from ._derived import cached_ecms_factor
+from ._optimal import ECMS, PMP, Replay, dp_solve_cycles, pmp_solve
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
 from ._simulate import (
@@ -68,7 +69,7 @@ def _ecms(params, cycles, strategy_config, progress):
     from ._config import load_strategy_config
 
     e = load_strategy_config(strategy_config).ecms
-    s0 = default_ecms_factor(params) if e.s0 is None else e.s0
+    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params)[0]
     ctrl = ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(e.kp), psi=jnp.asarray(e.psi), n_torques=e.torques)
     return ctrl, False, dict(s0=s0, s0_source="auto: mean PMP factor, reference cycles" if e.s0 is None else "config",
                              kp=e.kp, psi_kg_per_event=e.psi)
@@ -357,7 +358,7 @@ def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int =
     ``soc_window_ok`` (no cycle comes within ``SOC_BOUND_MARGIN`` of a bound of the SOC window:
     the step never lets the SOC leave it, so reaching a bound is what the thesis calls a
     violation) and ``final_soc_ok`` (every final SOC >= 0.40, thesis 3.2)."""
-    s0 = default_ecms_factor(params) if s0 is None else float(s0)
+    s0 = cached_ecms_factor(params)[0] if s0 is None else float(s0)
     grid = [(float(k), float(q)) for k in kps for q in psis]
     if not grid:
         raise ValueError("calibrate_ecms: empty k_p x psi grid; allowed: at least one value each")
@@ -375,8 +376,10 @@ def _sweep_summaries(params, cycles, controllers, infos, name, soc_offsets, buck
     x0 = float(params.soc_initial)
     runs = []
     for r, soc in enumerate([x0, *(x0 + o for o in soc_offsets)]):
+        # the SOC as an array, not a Python float: one program for every initial SOC
         runs.append(to_numpy(simulate_cycles(params, controllers, cycles, bucket_steps=bucket_steps,
-                                             runner=simulate_sweep, initial_soc=soc, devices=devices)))
+                                             runner=simulate_sweep, initial_soc=jnp.asarray(soc, float),
+                                             devices=devices)))
         if progress is not None:
             progress(r + 1, 1 + len(soc_offsets))
     b = params.battery

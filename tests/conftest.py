@@ -24,16 +24,37 @@ def all_cycles():
 
 @pytest.fixture(autouse=True, scope="session")
 def _private_cache_dir(tmp_path_factory):
-    """SDP maps solved by tests go to a temporary cache, never the user's."""
+    """SDP maps solved by tests go to a temporary cache, never the user's. Compiled programs go
+    to one session-wide compilation cache (a program compiled again after the module-wise
+    release below is read back, not recompiled); the CLI's own switch is off, so that a test
+    pointing HEVJAX_CACHE_DIR elsewhere does not move it (tests/test_cache.py tests the switch)."""
     import os
 
-    old = os.environ.get("HEVJAX_CACHE_DIR")
+    saved = {k: os.environ.get(k) for k in ("HEVJAX_CACHE_DIR", "HEVJAX_COMPILATION_CACHE")}
     os.environ["HEVJAX_CACHE_DIR"] = str(tmp_path_factory.mktemp("hevjax-cache"))
+    os.environ["HEVJAX_COMPILATION_CACHE"] = "0"
+    enable_session_compilation_cache(tmp_path_factory)
     yield
-    if old is None:
-        os.environ.pop("HEVJAX_CACHE_DIR", None)
-    else:
-        os.environ["HEVJAX_CACHE_DIR"] = old
+    hevjax.disable_compilation_cache()
+    for k, old in saved.items():
+        if old is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = old
+
+
+def session_compilation_cache(tmp_path_factory):
+    """The test session's compilation-cache folder."""
+    return str(tmp_path_factory.getbasetemp() / "compiled")
+
+
+def enable_session_compilation_cache(tmp_path_factory):
+    """JAX's compilation cache in the session folder, without hevjax's traced programs: tests
+    that patch a function must see it traced (tests/test_programs.py tests those)."""
+    from hevjax import _programs
+
+    hevjax.enable_compilation_cache(session_compilation_cache(tmp_path_factory))
+    _programs.set_trace_folder(None)
 
 
 @pytest.fixture(autouse=True, scope="module")

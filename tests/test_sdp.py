@@ -72,6 +72,45 @@ def test_vmap_over_problems_equals_a_loop():
         np.testing.assert_allclose(np.asarray(batched.cost_to_go[i]), np.asarray(one.cost_to_go), atol=1e-9)
 
 
+def test_both_evaluations_find_the_same_optimum_on_random_mdps():
+    """The default evaluation ("krylov") and the one before issue 17 ("jax-gmres") converge to
+    the same policy and cost-to-go; only "krylov" counts its products."""
+    for seed in range(3):
+        cost, p = _random_mdp(100 + seed, 6, 3)
+        mdp = hevjax.TabularMDP(cost=jnp.asarray(cost), transition=jnp.asarray(p))
+        new = hevjax.policy_iteration(mdp, tolerance=1e-12, evaluation_tolerance=1e-10)
+        old = hevjax.policy_iteration(mdp, tolerance=1e-12, evaluation_tolerance=1e-10, evaluation="jax-gmres")
+        for sol in (new, old):
+            assert int(sol.result) == hevjax.PIResult.CONVERGED and float(sol.residual) <= 1e-10
+        np.testing.assert_array_equal(np.asarray(new.policy), np.asarray(old.policy))
+        np.testing.assert_allclose(np.asarray(new.cost_to_go), _exact(cost, p, np.asarray(new.policy)), atol=1e-8)
+        assert int(new.products) > 0 and int(old.products) == -1
+    with pytest.raises(ValueError, match="evaluation 'cg'; allowed: 'krylov', 'jax-gmres'"):
+        hevjax.policy_iteration(mdp, evaluation="cg")
+
+
+@pytest.mark.parametrize("restart", [4, 40])  # 40 > the 30 states: the Krylov space breaks down (exactly solved)
+def test_krylov_evaluation_stops_on_the_max_norm_residual(restart):
+    from hevjax._policy_iteration import evaluate_policy_krylov
+
+    cost, p = _random_mdp(11, 30, 2, stop=0.01)
+    mdp = hevjax.TabularMDP(cost=jnp.asarray(cost), transition=jnp.asarray(p))
+    pi = jnp.zeros(30, jnp.int32)  # control 0 is always admissible
+    exact = _exact(cost, p, np.zeros(30, int))
+    j, res, products = evaluate_policy_krylov(mdp, pi, tolerance=1e-11, restart=restart, max_restarts=100)
+    j = np.asarray(j)
+    assert float(res) <= 1e-11
+    np.testing.assert_allclose(float(res), np.max(np.abs(j - np.asarray(mdp.apply_policy(jnp.asarray(j), pi)))),
+                               rtol=1e-6, atol=1e-15)
+    np.testing.assert_allclose(j, exact, atol=1e-9)
+    assert 2 < int(products) <= 2 + 100 * (restart + 1)
+    # a relative tolerance: stops at a fraction of the residual of the start (c_pi)
+    c = np.asarray(mdp.apply_policy(mdp.zero_cost_to_go(), pi))
+    r0 = np.max(np.abs(np.asarray(mdp.apply_policy(jnp.asarray(c), pi)) - c))
+    _, res, few = evaluate_policy_krylov(mdp, pi, tolerance=0.0, relative_tolerance=1e-3, restart=restart)
+    assert float(res) <= 1e-3 * r0 and int(few) < int(products)
+
+
 # --- the SDP problem on a small grid --------------------------------------------------------
 
 
@@ -125,6 +164,62 @@ def test_sdp_cost_to_go_satisfies_bellman(params, small):
     sol = hevjax.policy_iteration(mdp, tolerance=1e-10, evaluation_tolerance=1e-9)
     q = mdp.q_values(sol.cost_to_go)
     np.testing.assert_allclose(np.asarray(q.min(-1)), np.asarray(sol.cost_to_go), atol=1e-8)
+
+
+def test_constant_coarse_preconditioner_is_exact_on_functions_of_speed_and_acceleration(params, small):
+    """The default coarse space: a residual that depends on (v, a) only is solved exactly for
+    any policy, since every policy maps such functions by the driver chain alone."""
+    import dataclasses
+
+    grid, model = small
+    mdp = jax.jit(hevjax.build_sdp, static_argnames="n_torques")(params, model, grid, n_torques=6)
+    assert mdp.coarse == "constant"
+    rng = np.random.default_rng(3)
+    ok = np.asarray(mdp.tables.admissible)[:, :, :, None, :].repeat(2, axis=3)
+    policies = [np.asarray(jax.jit(lambda m: m.initial_policy())(mdp)),
+                np.argmax(ok + rng.uniform(0, 0.5, ok.shape), axis=-1).astype(np.int32)]  # random admissible
+    nx, nv, na, _ = grid.shape
+    r = jnp.broadcast_to(jnp.asarray(rng.standard_normal((1, nv, na, 1))), grid.shape)
+
+    @jax.jit
+    def solve_and_apply(m, pi, r):
+        x = m.preconditioner(pi)(r)
+        return x, x - (m.apply_policy(x, pi) - m.apply_policy(m.zero_cost_to_go(), pi))  # (I - P_pi) x
+
+    for pi in map(jnp.asarray, policies):
+        x, lhs = solve_and_apply(mdp, pi, r)
+        np.testing.assert_allclose(np.asarray(lhs), np.asarray(r), atol=1e-9 * float(jnp.max(jnp.abs(x))))
+    with pytest.raises(ValueError, match="coarse 'quadratic'; allowed: 'constant', 'linear'"):
+        dataclasses.replace(mdp, coarse="quadratic").preconditioner(pi)
+
+
+def test_sdp_evaluations_agree_on_a_small_grid(params, small, small_maps):
+    """The map of the default solver against that of the solver before issue 17."""
+    grid, model = small
+    maps, info = small_maps
+    assert info["evaluation"] == "krylov" and all(n > 0 for n in info["products"])
+    old, old_info = hevjax.sdp_solve(params, model, grid, alpha=10.0, beta=1e-3, n_torques=6, evaluation="jax-gmres")
+    assert int(old.result) == hevjax.PIResult.CONVERGED and old_info["products"] == [-1]
+    new = maps[1]
+    same = (np.asarray(new.engine_on) == np.asarray(old.engine_on)) & np.isclose(
+        np.asarray(new.engine_torque), np.asarray(old.engine_torque), rtol=0, atol=1e-9)
+    assert same.mean() >= 0.99, same.mean()
+    np.testing.assert_allclose(np.asarray(new.cost_to_go), np.asarray(old.cost_to_go), rtol=0, atol=1e-3)
+    with pytest.raises(ValueError, match="evaluation 'exact'; allowed: 'krylov', 'jax-gmres'"):
+        hevjax.sdp_solve(params, model, grid, evaluation="exact")
+
+
+def test_map_cache_key_names_the_solver(params, monkeypatch):
+    """A map solved by another method is another cache entry (the default changed in issue 17)."""
+    from hevjax import _sdp
+
+    spec = hevjax.load_strategy_config().sdp
+    model = hevjax.reference_driver_model()
+    key = _sdp._map_cache_key(params, spec, model)
+    assert _sdp._map_cache_key(params, spec, model) == key
+    assert _sdp.SDP_EVALUATION in _sdp.SDP_SOLVER
+    monkeypatch.setattr(_sdp, "SDP_SOLVER", "policy-iteration/jax-gmres/40x6")
+    assert _sdp._map_cache_key(params, spec, model) != key
 
 
 def test_raising_beta_lowers_engine_events(params, small, small_maps):

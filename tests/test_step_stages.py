@@ -1,6 +1,11 @@
 """The two-stage step (drive_stage, battery_stage) reproduces the single-function step bit for bit.
 
 The reference ``_old_step`` is a verbatim copy of ``hevjax._powertrain.step`` before the split.
+Eagerly every field is identical bit for bit. Under ``jit`` over a batch of candidates the integer
+and boolean fields are identical and the floats within a few units in the last place: since issue 17
+the drive stage reads the fuel map at the speed of a running engine, which is the same for every
+candidate of a step, so XLA evaluates the bilinear formula with that speed's weights once per step,
+and may round (contract multiply-adds) differently from the per-candidate formula of the old step.
 """
 
 import equinox as eqx
@@ -117,11 +122,15 @@ def packs(params):
     return {"shipped": params, "weak": weak}
 
 
-def _assert_identical(new: StepResult, old: StepResult):
+def _assert_identical(new: StepResult, old: StepResult, ulp: int = 0):
+    """Identical; with ``ulp``, floats within ``ulp`` units in the last place (see the module docstring)."""
     for name in _FIELDS:
         a, b = np.asarray(getattr(new, name)), np.asarray(getattr(old, name))
         assert a.dtype == b.dtype, name
         assert a.shape == b.shape, name
+        if ulp and a.dtype.kind == "f":
+            np.testing.assert_array_max_ulp(a, b, maxulp=ulp)
+            continue
         np.testing.assert_array_equal(a, b, err_msg=name, strict=True)
         if a.dtype.kind == "f":  # bit for bit, the sign of zeros included
             np.testing.assert_array_equal(a.view(np.uint64), b.view(np.uint64), err_msg=name)
@@ -208,7 +217,7 @@ def test_wltc_grid_equals_old_step(packs, pack, jit):
     for bit in bits + ([Status.BATTERY_POWER] if pack == "weak" else []):
         assert (status & bit).any(), Status.describe(bit)
     assert np.asarray(old.regen_curtailed).any()
-    _assert_identical(new, old)
+    _assert_identical(new, old, ulp=4 if jit else 0)
 
 
 def test_drive_point_is_soc_independent(params):

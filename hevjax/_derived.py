@@ -1,0 +1,86 @@
+"""Derived artefacts computed once and cached like the SDP map: the fitted driver model and
+ECMS's equivalence factor s0.
+
+Each entry is a verified ``.npz`` (:mod:`hevjax._artefact`) in :func:`hevjax.cache_dir`, named by
+a fingerprint of everything it is computed from (the vehicle's arrays, the cycles' samples, the
+method's settings and a format version). A damaged entry is a miss with a
+:class:`~hevjax.CacheWarning`, a stale one a quiet miss; either way it is recomputed and
+replaced atomically. An unwritable cache costs the next run the computation, never this
+run's result.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+
+from ._artefact import FLOAT, ArtefactError, CacheWarning, Field, load_npz, save_npz, warn_invalid_cache
+from ._cache import artefact_path
+
+ECMS_FACTOR_FORMAT = "hevjax.EcmsFactor/1"  # bump when PMP's method or defaults change its result
+_ECMS_FACTOR_SCHEMA = {"s0": Field(FLOAT, (), finite=True), "reachable_cycles": Field(FLOAT, ())}
+DRIVER_MODEL_METHOD = "fit_driver_model/defaults/1"  # bump when the fit's method or defaults change
+
+
+def cycles_fingerprint(cycles) -> str:
+    """Fingerprint of cycles' names, speed and slope samples (see :func:`hevjax._sdp.fingerprint`)."""
+    from ._sdp import fingerprint
+
+    return fingerprint([(np.asarray(c.speed), np.asarray(c.slope)) for c in cycles]) + str(len(cycles))
+
+
+def _store(path: str, what: str, save) -> None:
+    try:
+        save(path)
+    except OSError as err:
+        warnings.warn(f"{what} cache entry {path!r} cannot be written ({err.strerror or err}); the result is used "
+                      "but not cached", CacheWarning, stacklevel=3)
+
+
+def cached_driver_model(cycles=None):
+    """:func:`hevjax.fit_driver_model` on ``cycles`` (default: the reference cycles) with the
+    default grids, cached. Returns ``(model, path, was_cached)``."""
+    from ._cycles import reference_cycles
+    from ._markov import DRIVER_MODEL_FORMAT, fit_driver_model, load_driver_model, save_driver_model
+
+    cycles = reference_cycles() if cycles is None else cycles
+    path = artefact_path("driver-model", DRIVER_MODEL_FORMAT, DRIVER_MODEL_METHOD, cycles_fingerprint(cycles))
+    if os.path.exists(path):
+        try:
+            return load_driver_model(path), path, True
+        except ArtefactError as err:
+            warn_invalid_cache(err, "fitting again")
+    model = fit_driver_model(cycles)
+    _store(path, "driver model", lambda p: save_driver_model(model, p))
+    return model, path, False
+
+
+def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool = False):
+    """ECMS's s0 (:func:`hevjax.default_ecms_factor`: the mean PMP-equivalent factor over ``cycles``,
+    default the reference cycles), cached, keyed by the vehicle and the cycles.
+    Returns ``(s0, path, was_cached)``; with ``lookup_only``, ``None`` instead of solving."""
+    from ._cycles import reference_cycles
+    from ._optimal import pmp_solve
+    from ._sdp import fingerprint
+
+    cycles = reference_cycles() if cycles is None else cycles
+    path = artefact_path("ecms-s0", ECMS_FACTOR_FORMAT, fingerprint(params), cycles_fingerprint(cycles))
+    if os.path.exists(path):
+        try:
+            a = load_npz(path, "ECMS factor", ECMS_FACTOR_FORMAT, _ECMS_FACTOR_SCHEMA)
+            return float(a["s0"]), path, True
+        except ArtefactError as err:
+            warn_invalid_cache(err, "solving PMP again")
+    if lookup_only:
+        return None
+    r = pmp_solve(params, cycles, progress=progress)
+    ok = r["reachable"]
+    if not ok.any():
+        raise ValueError(f"ECMS factor: the target SOC is reachable by PMP on none of the {len(cycles)} reference "
+                         "cycles; allowed: cycles on which PMP reaches the target (or give s0 in the strategy config)")
+    s0 = float(np.mean(r["equivalence_factor"][ok]))
+    _store(path, "ECMS factor", lambda p: save_npz(p, ECMS_FACTOR_FORMAT,
+                                                    {"s0": np.float64(s0), "reachable_cycles": np.float64(ok.sum())}))
+    return s0, path, False
