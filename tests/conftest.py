@@ -24,18 +24,16 @@ def all_cycles():
 
 @pytest.fixture(autouse=True, scope="session")
 def _private_cache_dir(tmp_path_factory):
-    """SDP maps solved by tests go to a temporary cache, never the user's. Compiled programs go
-    to one session-wide compilation cache (a program compiled again after the module-wise
-    release below is read back, not recompiled); the CLI's own switch is off, so that a test
-    pointing HEVJAX_CACHE_DIR elsewhere does not move it (tests/test_cache.py tests the switch)."""
+    """SDP maps solved by tests go to a temporary cache, never the user's. The CLI's compilation
+    cache is off (``HEVJAX_COMPILATION_CACHE=0``): tests compile as a library user does, and a test
+    that patches a function sees it traced (tests/test_cache.py and tests/test_programs.py test
+    the switch, the cache and the kept programs)."""
     import os
 
     saved = {k: os.environ.get(k) for k in ("HEVJAX_CACHE_DIR", "HEVJAX_COMPILATION_CACHE")}
     os.environ["HEVJAX_CACHE_DIR"] = str(tmp_path_factory.mktemp("hevjax-cache"))
     os.environ["HEVJAX_COMPILATION_CACHE"] = "0"
-    enable_session_compilation_cache(tmp_path_factory)
     yield
-    hevjax.disable_compilation_cache()
     for k, old in saved.items():
         if old is None:
             os.environ.pop(k, None)
@@ -43,18 +41,9 @@ def _private_cache_dir(tmp_path_factory):
             os.environ[k] = old
 
 
-def session_compilation_cache(tmp_path_factory):
-    """The test session's compilation-cache folder."""
-    return str(tmp_path_factory.getbasetemp() / "compiled")
-
-
-def enable_session_compilation_cache(tmp_path_factory):
-    """JAX's compilation cache in the session folder, without hevjax's traced programs: tests
-    that patch a function must see it traced (tests/test_programs.py tests those)."""
-    from hevjax import _programs
-
-    hevjax.enable_compilation_cache(session_compilation_cache(tmp_path_factory))
-    _programs.set_trace_folder(None)
+def restore_session_compilation_cache():
+    """The test session's state after a test that switched the compilation cache on: off."""
+    hevjax.disable_compilation_cache()
 
 
 @pytest.fixture(autouse=True, scope="module")

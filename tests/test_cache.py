@@ -12,13 +12,13 @@ import pytest
 import hevjax
 from hevjax import _cache
 from hevjax._cli import main
-from conftest import enable_session_compilation_cache
+from conftest import restore_session_compilation_cache
 
 
 @pytest.fixture
 def restore_session_cache(tmp_path_factory):
     yield
-    enable_session_compilation_cache(tmp_path_factory)
+    restore_session_compilation_cache()
 
 
 def test_compilation_cache_writes_programs_and_clear_removes_them(tmp_path, monkeypatch, restore_session_cache):

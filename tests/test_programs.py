@@ -96,7 +96,7 @@ def test_damaged_entry_is_traced_again(folder):
 
 
 def test_enable_compilation_cache_sets_the_trace_folder(tmp_path, monkeypatch, tmp_path_factory):
-    from conftest import enable_session_compilation_cache
+    from conftest import restore_session_compilation_cache
 
     monkeypatch.setattr(_programs, "_state", {"folder": None})
     try:
@@ -105,7 +105,7 @@ def test_enable_compilation_cache_sets_the_trace_folder(tmp_path, monkeypatch, t
         hevjax.disable_compilation_cache()
         assert _programs.trace_folder() is None
     finally:
-        enable_session_compilation_cache(tmp_path_factory)
+        restore_session_compilation_cache()
 
 
 def test_source_hash_covers_the_package():

@@ -428,4 +428,7 @@ def test_two_processes_solve_and_save_the_same_cache_entry(params, model, tmp_pa
     assert len(paths) == 1
     path = paths.pop()
     hevjax.load_sdp_map(path, params, model)
-    assert os.listdir(tmp_path / "cache") == [os.path.basename(path)]
+    # the map, written once, and the driver model the writers fitted (cached since issue 17): no temporary files
+    names = sorted(os.listdir(tmp_path / "cache"))
+    models = [n for n in names if re.fullmatch(r"driver-model-[0-9a-f]{16}\.npz", n)]
+    assert len(models) == 1 and names == sorted([os.path.basename(path), models[0]])

@@ -57,13 +57,13 @@ def test_one_device_runs_unsharded_with_no_extra_compilation(params):
     assert jax.device_count() == 1  # the test process: the sharded runs are in the subprocess below
     assert _sharding.sharding_mesh(None, params) is None
     cycles = hevjax.batch_cycles(_short("nedc,artemis_urban,udds", 60))
-    before = _simulate._cached._cache_size() if hasattr(_simulate, "_cached") else None
+    before = _simulate.plain._cached._cache_size() if hasattr(_simulate.plain, "_cached") else None
     a = hevjax.simulate(params, hevjax.Thermal(), cycles).summary
     b = hevjax.simulate(params, hevjax.Thermal(), cycles, devices=1).summary
     assert a.fuel.shape == (3,)  # no padding
     np.testing.assert_array_equal(a.fuel, b.fuel)
     if before is not None:
-        assert _simulate._cached._cache_size() <= before + 1
+        assert _simulate.plain._cached._cache_size() <= before + 1
 
 
 SCRIPT = textwrap.dedent(r"""
@@ -151,9 +151,9 @@ SCRIPT = textwrap.dedent(r"""
     # placement: an even batch comes back split over both devices, and it has the shape and the
     # placement of the padded odd batch above: no new compilation
     from hevjax._simulate import _simulate
-    n0 = _simulate._cached._cache_size()
+    n0 = _simulate.plain._cached._cache_size()
     s4 = hevjax.simulate(params, h, hevjax.batch_cycles(cycles[::-1] + cycles[:1]), trajectory=True).summary
-    out["recompiled"] = _simulate._cached._cache_size() - n0
+    out["recompiled"] = _simulate.plain._cached._cache_size() - n0
     out["even_fuel_sharding"] = _sharding.describe(s4.fuel)
     placed = _sharding.shard_leading(_sharding.pad_cycles(batch, 4), _sharding.device_mesh())
     out["padded_input_sharding"] = _sharding.describe(placed.speed)
