@@ -702,17 +702,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         _enable_x64()
-        if args.command != "cache" and not args.no_compilation_cache:
-            from ._cache import compilation_cache_wanted, enable_compilation_cache
-
-            if compilation_cache_wanted():
-                with warnings.catch_warnings():
-                    warnings.showwarning = lambda message, category, *rest, **kw: print(
-                        f"hevjax: warning: {message}", file=sys.stderr)
-                    enable_compilation_cache()
         with warnings.catch_warnings():
             warnings.showwarning = lambda message, category, *rest, **kw: print(
                 f"hevjax: warning: {message}", file=sys.stderr)
+            if args.command != "cache" and not args.no_compilation_cache:
+                from ._cache import default_compilation_cache
+
+                default_compilation_cache()
             if getattr(args, "strict", False):
                 from ._config import PlausibilityWarning
 

@@ -25,7 +25,7 @@ DRIVER_MODEL_METHOD = "fit_driver_model/defaults/1"  # bump when the fit's metho
 
 
 def cycles_fingerprint(cycles) -> str:
-    """Fingerprint of cycles' names, speed and slope samples (see :func:`hevjax._sdp.fingerprint`)."""
+    """Fingerprint of cycles' speed and slope samples and their count (see :func:`hevjax._sdp.fingerprint`)."""
     from ._sdp import fingerprint
 
     return fingerprint([(np.asarray(c.speed), np.asarray(c.slope)) for c in cycles]) + str(len(cycles))
