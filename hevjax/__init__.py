@@ -21,7 +21,7 @@ from ._cache import (
     disable_compilation_cache,
     enable_compilation_cache,
 )
-from ._derived import cached_driver_model, cached_ecms_factor
+from ._derived import cached_driver_model, cached_ecms_factor, cached_pmp_solve
 from ._config import (
     PlausibilityWarning,
     VehicleSpec,
@@ -125,6 +125,7 @@ from ._simulate import (
     Solution,
     Summary,
     fuel_l_per_100km,
+    map_buckets,
     simulate,
     simulate_cycles,
     simulate_initial_soc,

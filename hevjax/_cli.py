@@ -514,7 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="compile without JAX's persistent compilation cache (default: on, in the hevjax cache "
                              "folder; also HEVJAX_COMPILATION_CACHE=0)")
     sub = parser.add_subparsers(dest="command", required=True)
-    from ._study import strategy_names
+    from ._study import DEFAULT_COMPARE, strategy_names
 
     def common(p, default_cycles):
         p.add_argument("--cycles", default=None,
@@ -545,7 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cmp_ = sub.add_parser("compare", help="the study's comparison: every strategy on random100 (Table 3.1)")
     cmp_.add_argument("--strategies", default=None,
-                      help="comma list of " + ", ".join(strategy_names()) + " (default: thermal,heuristic,ecms,pmp)")
+                      help="comma list of " + ", ".join(strategy_names()) + f" (default: {','.join(DEFAULT_COMPARE)})")
     common(cmp_, "random100")
     cmp_.set_defaults(func=_compare)
 

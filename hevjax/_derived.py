@@ -1,5 +1,5 @@
-"""Derived artefacts computed once and cached like the SDP map: the fitted driver model and
-ECMS's equivalence factor s0.
+"""Derived artefacts computed once and cached like the SDP map: the fitted driver model,
+ECMS's equivalence factor s0 and PMP's co-states per cycle.
 
 Each entry is a verified ``.npz`` (:mod:`hevjax._artefact`) in :func:`hevjax.cache_dir`, named by
 a fingerprint of everything it is computed from (the vehicle's arrays, the cycles' samples, the
@@ -16,12 +16,15 @@ import warnings
 
 import numpy as np
 
-from ._artefact import FLOAT, ArtefactError, CacheWarning, Field, load_npz, save_npz, warn_invalid_cache
+from ._artefact import BOOL, FLOAT, ArtefactError, CacheWarning, Field, load_npz, save_npz, warn_invalid_cache
 from ._cache import artefact_path
 
 ECMS_FACTOR_FORMAT = "hevjax.EcmsFactor/1"  # bump when PMP's method or defaults change its result
 _ECMS_FACTOR_SCHEMA = {"s0": Field(FLOAT, (), finite=True), "reachable_cycles": Field(FLOAT, ())}
 DRIVER_MODEL_METHOD = "fit_driver_model/defaults/1"  # bump when the fit's method or defaults change
+PMP_COSTATE_FORMAT = "hevjax.PmpCostates/1"  # bump when pmp_solve's method changes its result
+_PMP_FIELDS = ("costate", "equivalence_factor", "soc_final", "reachable", "converged")
+_PMP_FLAGS = ("reachable", "converged")
 
 
 def cycles_fingerprint(cycles) -> str:
@@ -84,3 +87,37 @@ def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool 
     _store(path, "ECMS factor", lambda p: save_npz(p, ECMS_FACTOR_FORMAT,
                                                     {"s0": np.float64(s0), "reachable_cycles": np.float64(ok.sum())}))
     return s0, path, False
+
+
+def cached_pmp_solve(params, cycles: list, progress=None, **options):
+    """:func:`hevjax.pmp_solve` on ``cycles`` with ``options`` (its keywords), cached, keyed by the
+    vehicle, the cycles' samples and every option. Returns ``(result, path, was_cached)``: the
+    result is :func:`hevjax.pmp_solve`'s dict of per-cycle arrays, equal to a fresh solve's (the
+    same arrays, read back)."""
+    import inspect
+
+    from ._optimal import pmp_solve
+    from ._sdp import fingerprint
+
+    defaults = {k: v.default for k, v in inspect.signature(pmp_solve).parameters.items()
+                if v.kind is inspect.Parameter.KEYWORD_ONLY and k not in ("progress", "threads")}
+    threads = options.pop("threads", None)  # no effect on the result
+    unknown = sorted(set(options) - set(defaults))
+    if unknown:
+        raise ValueError(f"pmp_solve options {unknown}; allowed: {sorted(defaults)}")
+    settings = tuple(sorted({**defaults, **options}.items()))
+    n = len(cycles)
+    path = artefact_path("pmp-costates", PMP_COSTATE_FORMAT, fingerprint(params), cycles_fingerprint(cycles),
+                         repr(settings))
+    schema = {k: Field(BOOL if k in _PMP_FLAGS else FLOAT, (n,), finite=k not in _PMP_FLAGS) for k in _PMP_FIELDS}
+    if os.path.exists(path):
+        try:
+            a = load_npz(path, "PMP co-states", PMP_COSTATE_FORMAT, schema)
+            return {k: np.asarray(a[k]) for k in _PMP_FIELDS}, path, True
+        except ArtefactError as err:
+            warn_invalid_cache(err, "solving PMP again")
+    r = pmp_solve(params, cycles, progress=progress, threads=threads, **options)
+    _store(path, "PMP co-states", lambda p: save_npz(p, PMP_COSTATE_FORMAT,
+                                                      {k: np.asarray(r[k], bool if k in _PMP_FLAGS else np.float64)
+                                                                     for k in _PMP_FIELDS}))
+    return r, path, False

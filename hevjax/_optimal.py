@@ -47,7 +47,7 @@ from ._powertrain import (
     soc_derivative_current,
     step,
 )
-from ._simulate import length_buckets, simulate_per_cycle
+from ._simulate import length_buckets, map_buckets, simulate_per_cycle
 
 _UNMET = Status.DEMAND_UNMET
 __all__ = ["admissible", "demand_impossible"]  # re-exported from hevjax._control
@@ -126,10 +126,12 @@ def equivalence_factor(params, costate):
 
 def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16, costate_range=(-2.0, 0.0),
               soc_tolerance: float = 0.002, bucket_steps: int = 1200, candidates: str = "all",
-              progress=None) -> dict:
+              progress=None, threads: int | None = None) -> dict:
     """Co-state per cycle by bisection on the final SOC; returns NumPy arrays per cycle.
 
-    ``candidates``: see :class:`PMP`.
+    ``candidates``: see :class:`PMP`. ``threads``: the length buckets' bisections run side by side
+    on this many threads (:func:`hevjax.map_buckets`; default one per CPU core; the result does
+    not depend on it). ``progress(bucket, iteration)`` may be called from those threads.
 
     ``reachable``: the target lies between the final SOCs at the two ends of
     ``costate_range``; ``converged``: the final SOC is within ``soc_tolerance``.
@@ -142,8 +144,11 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
     lam = np.zeros(n)
     final = np.zeros(n)
     reachable = np.zeros(n, bool)
-    for b, (idx, batch) in enumerate(length_buckets(cycles, bucket_steps)):
-        m = len(idx)
+    buckets = length_buckets(cycles, bucket_steps)
+    number = {int(idx[0]): b for b, (idx, _) in enumerate(buckets)}
+
+    def bisect(idx, batch):  # one bucket's bisection (the buckets run side by side: map_buckets)
+        b, m = number[int(idx[0])], len(idx)
 
         def run(values):
             s = simulate_per_cycle(params, PMP(costate=jnp.asarray(values), n_torques=n_torques,
@@ -165,9 +170,10 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
             if progress is not None:
                 progress(b, it)
         pick_lo = np.abs(x_lo - target) <= np.abs(x_hi - target)
-        lam[idx] = np.where(pick_lo, lo, hi)
-        final[idx] = np.where(pick_lo, x_lo, x_hi)
-        reachable[idx] = ok
+        return np.where(pick_lo, lo, hi), np.where(pick_lo, x_lo, x_hi), ok
+
+    for (idx, _), (lam_b, final_b, ok_b) in zip(buckets, map_buckets(bisect, buckets, threads)):
+        lam[idx], final[idx], reachable[idx] = lam_b, final_b, ok_b
     return dict(costate=lam, equivalence_factor=equivalence_factor(params, lam), soc_final=final,
                 reachable=reachable, converged=reachable & (np.abs(final - target) <= soc_tolerance))
 

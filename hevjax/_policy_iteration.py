@@ -47,9 +47,9 @@ EVALUATIONS = ("krylov", "jax-gmres")  # policy-evaluation methods of policy_ite
 class PIResult(enum.IntEnum):
     """Result codes of :func:`policy_iteration`."""
 
-    CONVERGED = 0  # improvement below tolerance and policy stable
+    CONVERGED = 0  # improvement below tolerance, policy stable, its evaluation within evaluation_tolerance
     MAX_ITERATIONS = 1  # stopped at max_iterations
-    EVALUATION_FAILED = 2  # a policy evaluation left a residual above evaluation_tolerance
+    EVALUATION_FAILED = 2  # out of iterations, the last policy evaluation short of the residual asked of it
     NOT_FINITE = 3  # a non-finite cost-to-go (an inadmissible control was chosen)
 
     @classmethod
@@ -273,7 +273,8 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
     j0, res0, n0 = evaluate(pi0, None, evaluation_tolerance * 0.1, forcing if krylov else 0.0)
     nan = jnp.full(max_iterations, jnp.nan, j0.dtype)
     init = dict(j=j0, pi=pi0, it=jnp.zeros((), jnp.int32), hist=nan, changed=jnp.full(max_iterations, -1, jnp.int32),
-                res=res0, done=jnp.zeros((), bool), code=jnp.int32(PIResult.MAX_ITERATIONS), products=n0)
+                res=res0, asked=jnp.full((), jnp.inf, res0.dtype),  # the residual the last evaluation was asked for
+                done=jnp.zeros((), bool), code=jnp.int32(PIResult.MAX_ITERATIONS), products=n0)
 
     def cond(s):
         return (~s["done"]) & (s["it"] < max_iterations)
@@ -289,22 +290,23 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
         changed = jnp.sum(pi != s["pi"]).astype(jnp.int32)
         if progress is not None:
             jax.debug.callback(progress, s["it"] + 1, improvement)
-        stable = (improvement <= tolerance) & (changed == 0)
+        # stable: no improvement of a policy evaluated to the tolerance (an inexact evaluation can leave
+        # J below T J everywhere, no improvement in sight: it is evaluated again, to the tolerance)
+        stable = (improvement <= tolerance) & (changed == 0) & (s["res"] <= evaluation_tolerance)
+        asked = jnp.maximum(evaluation_tolerance * 0.1, forcing * improvement).astype(s["asked"].dtype)
         j, res, n = jax.lax.cond(stable, lambda: (s["j"], s["res"], jnp.zeros((), jnp.int32)),
-                                 lambda: evaluate(pi, best, jnp.maximum(evaluation_tolerance * 0.1,
-                                                                        forcing * improvement)))
+                                 lambda: evaluate(pi, best, asked))
         finite = jnp.all(jnp.isfinite(j))
-        eval_ok = res <= evaluation_tolerance
-        code = jnp.where(~finite, PIResult.NOT_FINITE,
-                         jnp.where(stable & eval_ok, PIResult.CONVERGED,
-                                   jnp.where(stable, PIResult.EVALUATION_FAILED, PIResult.MAX_ITERATIONS)))
+        code = jnp.where(~finite, PIResult.NOT_FINITE, jnp.where(stable, PIResult.CONVERGED, PIResult.MAX_ITERATIONS))
         return dict(j=j, pi=pi, it=s["it"] + 1, hist=s["hist"].at[s["it"]].set(improvement),
-                    changed=s["changed"].at[s["it"]].set(changed), res=res,
+                    changed=s["changed"].at[s["it"]].set(changed), res=res, asked=jnp.where(stable, s["asked"], asked),
                     done=stable | ~finite, code=code.astype(jnp.int32),
                     products=jnp.where(krylov, s["products"] + n, -1).astype(jnp.int32))
 
     s = jax.lax.while_loop(cond, body, init)
     code = jnp.where(jnp.all(jnp.isfinite(j0)) | s["done"], s["code"], PIResult.NOT_FINITE)
+    # out of iterations with the last evaluation short of the residual it was asked for: it is what failed
+    code = jnp.where((code == PIResult.MAX_ITERATIONS) & (s["res"] > s["asked"]), PIResult.EVALUATION_FAILED, code)
     return PISolution(cost_to_go=s["j"], policy=s["pi"], iterations=s["it"], improvement_history=s["hist"],
                       changed_history=s["changed"], residual=s["res"], result=code.astype(jnp.int32),
                       products=s["products"])

@@ -31,6 +31,8 @@ benchmarks); the results agree to rounding.
 
 from __future__ import annotations
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -378,16 +380,51 @@ def length_buckets(cycles: list, bucket_steps: int = 600) -> list[tuple[np.ndarr
     return out
 
 
+def bucket_threads(n_buckets: int, threads: int | None = None) -> int:
+    """Threads over which :func:`map_buckets` runs ``n_buckets`` calls: ``threads`` when given (>= 1),
+    else one per CPU core (at most one per bucket), and 1 with several JAX devices (the runners
+    shard a call over them instead)."""
+    if threads is not None:
+        if int(threads) < 1:
+            raise ValueError(f"threads = {threads}; allowed: an integer >= 1 (or None: one per CPU core)")
+        return max(1, min(int(threads), n_buckets))
+    if jax.device_count() > 1:
+        return 1
+    return max(1, min(os.cpu_count() or 1, n_buckets))
+
+
+def map_buckets(fn, buckets: list, threads: int | None = None) -> list:
+    """``[fn(idx, batch) for idx, batch in buckets]``, each call's arrays ready, the calls spread
+    over :func:`bucket_threads` threads, the largest bucket (cycles x steps) first.
+
+    A JAX program runs on the thread that calls it, so calls from one thread run one after the
+    other; from several threads, the buckets' programs (and their compilations) run side by side
+    on the CPU's cores. Every bucket is computed by the same program either way: the results do
+    not depend on ``threads``."""
+    n = bucket_threads(len(buckets), threads)
+    if n == 1:
+        return [jax.block_until_ready(fn(idx, batch)) for idx, batch in buckets]
+    from concurrent.futures import ThreadPoolExecutor
+
+    cost = [batch.speed.shape[0] * batch.speed.shape[1] for _, batch in buckets]
+    order = sorted(range(len(buckets)), key=lambda i: -cost[i])
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="hevjax-bucket") as pool:
+        futures = {i: pool.submit(lambda b: jax.block_until_ready(fn(*b)), buckets[i]) for i in order}
+        return [futures[i].result() for i in range(len(buckets))]
+
+
 def simulate_cycles(params: VehicleParams, controller: AbstractController, cycles: list, *,
                     bucket_steps: int = 600, runner=None, per_cycle: bool = False, devices=None,
-                    **kwargs) -> Summary:
+                    threads: int | None = None, **kwargs) -> Summary:
     """:func:`simulate` (or ``runner``, e.g. :func:`simulate_initial_soc`) over a list of cycles in
     length buckets; the summaries are put back in the order of ``cycles`` (cycle axis last).
 
     ``per_cycle``: the controller's array leaves carry the cycle axis (in the order of ``cycles``);
     each bucket gets its slice. ``devices``: passed on to the runner when given (the runners of
-    this module shard over all devices by default; see :func:`simulate`). The cycles must be
-    sampled at the vehicle's time step (:func:`hevjax.check_time_step`)."""
+    this module shard over all devices by default; see :func:`simulate`). ``threads``: the
+    buckets run side by side on this many threads (default: one per CPU core; see
+    :func:`map_buckets`; the results do not depend on it). The cycles must be sampled at the
+    vehicle's time step (:func:`hevjax.check_time_step`)."""
     from ._cycles import check_time_step
 
     check_time_step(cycles, params)
@@ -397,11 +434,14 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
         runner = simulate_per_cycle if per_cycle else simulate
     elif per_cycle:
         kwargs["per_cycle"] = True
-    parts, order = [], []
-    for idx, batch in length_buckets(cycles, bucket_steps):
+
+    def run(idx, batch):
         ctrl = (jax.tree_util.tree_map(lambda x: x[jnp.asarray(idx)], controller) if per_cycle else controller)
-        parts.append(runner(params, ctrl, batch, **kwargs).summary)
-        order.append(idx)
+        return runner(params, ctrl, batch, **kwargs).summary
+
+    buckets = length_buckets(cycles, bucket_steps)
+    parts = map_buckets(run, buckets, threads)
+    order = [idx for idx, _ in buckets]
     inverse = np.argsort(np.concatenate(order))
     lead = parts[0].fuel.ndim - 1  # sweep axes before the cycle axis
 

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 
 from ._control import AbstractController, Heuristic, Thermal
 from ._generate import KINDS, classify
-from ._derived import cached_ecms_factor
-from ._optimal import ECMS, PMP, Replay, dp_solve_cycles, pmp_solve
+from ._derived import cached_ecms_factor, cached_pmp_solve
+from ._optimal import ECMS, PMP, Replay, dp_solve_cycles
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
 from ._simulate import (
@@ -41,8 +41,8 @@ def strategy_names() -> tuple[str, ...]:
 
 
 def _pmp(params, cycles, strategy_config, progress):
-    r = pmp_solve(params, cycles, progress=progress)
-    info = dict(costate=r["costate"].tolist(), equivalence_factor=r["equivalence_factor"].tolist(),
+    r, _, cached = cached_pmp_solve(params, cycles, progress=progress)  # co-states are a derived artefact
+    info = dict(costates_cached=cached, costate=r["costate"].tolist(), equivalence_factor=r["equivalence_factor"].tolist(),
                 reachable=r["reachable"].tolist(), converged=r["converged"].tolist(),
                 unreachable_cycles=[c.name for c, ok in zip(cycles, r["reachable"]) if not ok],
                 optimum_feasible=r["reachable"].tolist(),

@@ -128,3 +128,24 @@ def test_driver_model_is_cached(tmp_path, monkeypatch):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
     assert hevjax.cached_driver_model(cycles[:2])[1] != path
+
+
+def test_pmp_costates_are_cached_by_vehicle_cycles_and_options(params, tmp_path, monkeypatch):
+    monkeypatch.setenv("HEVJAX_CACHE_DIR", str(tmp_path))
+    cycles = [hevjax.load_cycle("nedc")]
+    options = dict(iterations=6, n_torques=9)
+    r, path, cached = hevjax.cached_pmp_solve(params, cycles, **options)
+    assert not cached and os.path.isfile(path)
+    fresh = hevjax.pmp_solve(params, cycles, **options)
+    again, path2, cached = hevjax.cached_pmp_solve(params, cycles, **options)
+    assert cached and path2 == path
+    for key, value in fresh.items():
+        np.testing.assert_array_equal(again[key], value)
+        assert again[key].dtype == np.asarray(value).dtype
+    assert hevjax.cached_pmp_solve(params, cycles, iterations=5, n_torques=9)[1] != path  # options in the key
+    with open(path, "r+b") as fh:
+        fh.truncate(40)
+    with pytest.warns(hevjax.CacheWarning, match="PMP co-states cache entry .* is invalid .*solving PMP again"):
+        assert not hevjax.cached_pmp_solve(params, cycles, **options)[2]
+    with pytest.raises(ValueError, match=r"pmp_solve options \['iteration'\]; allowed: \["):
+        hevjax.cached_pmp_solve(params, cycles, iteration=3)

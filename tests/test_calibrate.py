@@ -148,6 +148,7 @@ def test_relaxed_heuristic_gradient_is_finite_and_matches_differences(params, he
         assert float(grad[i]) == pytest.approx(float(fd), rel=0.05, abs=1e-7)
 
 
+@pytest.mark.slow
 def test_heuristic_gradient_calibration_is_judged_by_the_exact_strategy(params, short):
     cycle, _ = short
     r = hevjax.calibrate_heuristic_gradient(params, [cycle], s0_reference=S0, outer_iterations=1, inner_steps=2,

@@ -165,6 +165,7 @@ def test_deceleration_rule_engine_off_after_3_s(params):
     assert np.all(on_short[1:]) and rules_short["deceleration_off_steps"] == 0
 
 
+@pytest.mark.slow
 def test_rules_compose_and_outer_rules_win(params):
     speed = [0.0] + [15.0] * 60
     wants = np.zeros(61, bool)
@@ -221,6 +222,7 @@ def test_wrapped_controller_without_rules_is_unchanged(params):
     np.testing.assert_array_equal(np.asarray(a.fuel), np.asarray(b.fuel))
 
 
+@pytest.mark.slow
 def test_cli_simulate_with_rules_from_config(tmp_path):
     import json
 

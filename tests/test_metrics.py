@@ -113,6 +113,7 @@ def test_pathway_sum_rules_hybrid(params, some_cycles):
         assert np.all(p[k] >= 0), k
 
 
+@pytest.mark.slow
 def test_heuristic_padded_equals_unpadded(params, some_cycles):
     h = hevjax.Heuristic.from_config()
     together = hevjax.simulate(params, h, hevjax.batch_cycles(some_cycles)).summary
@@ -160,6 +161,7 @@ def test_sweep_of_16_traces_once_and_equals_single_runs(params):
     np.testing.assert_allclose(np.asarray(sweep.fuel[5]), np.asarray(single.fuel), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_heuristic_keeps_soc_window_on_random100(params):
     cycles = hevjax.batch_cycles(hevjax.load_random100())
     s = hevjax.simulate(params, hevjax.Heuristic.from_config(), cycles).summary
@@ -235,6 +237,7 @@ def test_cli_compare_json(tmp_path, capsys):
     assert "corrected" in printed and "heuristic" in printed
 
 
+@pytest.mark.slow
 def test_cli_compare_both_averages_and_kinds(tmp_path, capsys):
     out = tmp_path / "cmp.json"
     cycles = ["nycc", "udds", "wltc_class3b"]  # urban, suburban, mixed by hevjax.classify

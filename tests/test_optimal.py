@@ -76,6 +76,7 @@ def test_unreachable_target_is_reported(params):
     assert not d["feasible"][0] and np.isinf(d["fuel"][0])
 
 
+@pytest.mark.slow
 def test_dp_with_event_cost_has_fewer_events(params):
     cycle = [hevjax.load_cycle("nedc")]
     plain = hevjax.dp_solve_cycles(params, cycle)

@@ -117,6 +117,7 @@ def test_every_strategy_keeps_soc_in_the_window(params, small_sdp, accelerations
         _check_run(params, name, run(params, ctrl, batch, trajectory=True))
 
 
+@pytest.mark.slow
 def test_climb_online_strategies_stay_in_window_and_count_unmet(params, small_sdp, tmp_path):
     cycle = hevjax.load_cycle_csv(_climb_csv(tmp_path / "climb.csv", seconds=200))
     batch = hevjax.batch_cycles([cycle])
@@ -143,7 +144,7 @@ def test_least_unmet_fallback_prefers_full_torque(params):
     assert bool(control.engine_on) and float(control.engine_torque) == pytest.approx(float(full))
 
 
-@pytest.mark.parametrize("strategy", ["dp", "pmp"])
+@pytest.mark.parametrize("strategy", [pytest.param("dp", marks=pytest.mark.slow), "pmp"])
 def test_cli_climb_optimum_is_infeasible(strategy, tmp_path, capsys):
     csv = _climb_csv(tmp_path / "climb.csv")
     out = tmp_path / "out.json"

@@ -31,9 +31,20 @@ def _exact(cost, p, policy):
     return np.linalg.solve(np.eye(n) - p[np.arange(n), policy], c)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 10_000), n_states=st.integers(2, 5), n_controls=st.integers(1, 3))
 def test_policy_iteration_is_exact_and_optimal_on_random_mdps(seed, n_states, n_controls):
+    _check_exact_and_optimal(seed, n_states, n_controls)
+
+
+@pytest.mark.slow
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n_states=st.integers(2, 5), n_controls=st.integers(1, 3))
+def test_policy_iteration_is_exact_and_optimal_on_many_random_mdps(seed, n_states, n_controls):
+    _check_exact_and_optimal(seed, n_states, n_controls)
+
+
+def _check_exact_and_optimal(seed, n_states, n_controls):
     cost, p = _random_mdp(seed, n_states, n_controls)
     sol = hevjax.policy_iteration(hevjax.TabularMDP(cost=jnp.asarray(cost), transition=jnp.asarray(p)),
                                   tolerance=1e-12, evaluation_tolerance=1e-10)
@@ -351,6 +362,7 @@ def test_cli_sdp_solve_and_simulate_with_cache(tmp_path, monkeypatch, capsys):
     assert "beta [-1.0]; allowed: finite numbers >= 0" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cli_calibrate_sdp(tmp_path, capsys):
     import json
 

@@ -66,6 +66,7 @@ def test_controller_runs_under_jit_and_vmap_with_soc_in_window(params, fitted):
     np.testing.assert_allclose(np.asarray(swept.summary.fuel[1]), np.asarray(s.fuel), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_step_constrained_follows_the_constraint_and_driveability_wraps_it(params, fitted):
     policy, _ = fitted
     ctrl = mlp.SDPMLP(policy=policy)
@@ -87,7 +88,7 @@ def test_step_constrained_follows_the_constraint_and_driveability_wraps_it(param
     assert float(s.soc_min[0]) >= 0.30 - 1e-12 and float(s.soc_max[0]) <= 0.70 + 1e-12
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float16"])
+@pytest.mark.parametrize("dtype", ["float32", pytest.param("float16", marks=pytest.mark.slow)])
 def test_save_load_round_trip_gives_identical_simulation(params, small_map, fitted, tmp_path, dtype):
     policy, info = fitted
     if dtype == "float16":

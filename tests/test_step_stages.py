@@ -202,8 +202,8 @@ def _new_grid(params, demand, controls, soc):
     return jax.vmap(lambda p: per_soc(params, soc, p))(points)
 
 
-@pytest.mark.parametrize("jit", [False, True])
-@pytest.mark.parametrize("pack", ["shipped", "weak"])
+@pytest.mark.parametrize("pack, jit", [pytest.param("shipped", False, marks=pytest.mark.slow), ("shipped", True),
+                                       ("weak", False), ("weak", True)])
 def test_wltc_grid_equals_old_step(packs, pack, jit):
     """The whole WLTC x candidates x SOCs at the window's edges (every cut fires), batched
     as the DP batches it, equals the old step -- eagerly and under jit."""
