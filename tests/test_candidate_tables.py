@@ -123,6 +123,7 @@ def test_precomputed_path_equals_step_by_step(params, short_cycles, name):
         assert sum(int(np.sum(v)) for v in old.summary.rules.values()) > 0
 
 
+@pytest.mark.slow
 def test_pmp_per_cycle_and_initial_socs_equal_step_by_step(params, short_cycles):
     pmp = hevjax.PMP(costate=jnp.asarray([-0.9, -1.1]), n_torques=41)
     new = hevjax.simulate_per_cycle(params, pmp, short_cycles, trajectory=True)

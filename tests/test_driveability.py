@@ -83,6 +83,7 @@ def test_dwell_gives_way_at_standstill(params):
     assert int(s.short_dwells[0]) == sum(v for k, v in rules.items() if k.startswith("short_by"))
 
 
+@pytest.mark.slow
 def test_dwell_gives_way_near_the_soc_bounds(params):
     wants = (np.arange(121) // 5) % 2 == 1
     on, _, rules, s = _run(params, _dwell(_script(wants)), CRUISE, soc0=0.31)
@@ -152,6 +153,7 @@ def test_high_speed_rule_with_hysteresis(params):
     assert rules["high_speed_on_steps"] == 60 - first
 
 
+@pytest.mark.slow
 def test_deceleration_rule_engine_off_after_3_s(params):
     speed = np.concatenate([[0.0], np.full(20, 50.0), 50 - 3.6 * 0.5 * np.arange(1, 9), np.full(10, 35.6)])
     rule = hevjax.DecelerationRule(inner=_script(np.ones(speed.size, bool), torque=0.0), after=jnp.asarray(3.0))
@@ -187,6 +189,7 @@ def test_with_driveability_builds_from_config(params):
     assert isinstance(c.inner.inner, hevjax.NoiseRules) and isinstance(c.inner.inner.inner, hevjax.MinimumDwell)
 
 
+@pytest.mark.slow
 def test_ecms_with_20_s_dwell_attributes_every_short_dwell(params):
     cycles = hevjax.load_cycles("wltc_class3b,artemis_urban")
     ecms = hevjax.ECMS(s0=jnp.asarray(2.97), kp=jnp.asarray(3.0), psi=jnp.asarray(0.0))

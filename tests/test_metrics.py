@@ -148,6 +148,7 @@ def _heuristics(values):
             for v in values]
 
 
+@pytest.mark.slow
 def test_sweep_of_16_traces_once_and_equals_single_runs(params):
     cycles = hevjax.batch_cycles(hevjax.load_cycles("nedc,udds"))
     values = np.linspace(0.35, 0.5, 16)

@@ -177,6 +177,7 @@ def _small_sdp_config(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_cli_corrupt_cached_map_is_resolved_and_map_option_names_it(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("HEVJAX_CACHE_DIR", str(tmp_path / "cache"))
     cfg = _small_sdp_config(tmp_path)

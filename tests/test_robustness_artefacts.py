@@ -413,6 +413,7 @@ _WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_two_processes_solve_and_save_the_same_cache_entry(params, model, tmp_path):
     import dataclasses
     import json

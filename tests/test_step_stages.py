@@ -165,6 +165,7 @@ def test_step_equals_old_step(packs, demand, control, soc, pack):
     _assert_identical(step(params, state, c, d), _old_step(params, state, c, d))
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(demand=demands, soc=socs, pack=st.sampled_from(["shipped", "weak"]))
 def test_candidates_equal_old_step(packs, demand, soc, pack):
