@@ -30,6 +30,9 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_simulate import _agree  # noqa: E402  (each field relative to its largest value, at least 1)
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -40,15 +43,6 @@ def previous_package(revision: str, folder: str):
     os.rename(os.path.join(folder, "hevjax"), os.path.join(folder, "hevjax_prev"))
     sys.path.insert(0, folder)
     return importlib.import_module("hevjax_prev")
-
-
-def _agree(a, b) -> float:
-    worst = 0.0
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        x, y = np.asarray(x, float), np.asarray(y, float)
-        scale = max(1.0, float(np.max(np.abs(y), initial=0.0)))
-        worst = max(worst, float(np.max(np.abs(x - y), initial=0.0)) / scale)
-    return worst
 
 
 def main():
