@@ -121,6 +121,7 @@ from ._powertrain import (
     traction_force,
     wheel_demand,
 )
+from ._packing import PackedBatch, lane_layout, pack_cycles
 from ._simulate import (
     Solution,
     Summary,

@@ -45,7 +45,12 @@ from ._powertrain import (
     PowertrainState,
     Status,
     StepResult,
+    DrivePoint,
+    _candidate,
+    _point_axes,
+    battery_stage,
     candidate_table,
+    drive_stage,
     engine_candidates,
     engine_max_torque,
     engine_optimal_torque,
@@ -136,32 +141,17 @@ def least_unmet(results, allowed=None, *, best=None, any_allowed=None) -> jax.Ar
 
 
 def _candidate_reduce(argmins=(), mins=(), anys=()):
-    """Over the candidate axis (last), in one pass: ``jnp.argmin`` of each of ``argmins``, ``jnp.min`` of each
-    of ``mins``, ``jnp.any`` of each of ``anys`` (NaN-free keys). One variadic reduction instead of one per
-    quantity: on CPU each reduction over a few dozen candidates is a loop of its own, which re-evaluates
-    the elementwise work feeding it."""
-    shape = jnp.broadcast_shapes(*[jnp.shape(a) for a in (*argmins, *mins, *anys)])
-    n = shape[-1]
-    index = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), shape)
-    bits = sum((jnp.asarray(a, jnp.int32) << j for j, a in enumerate(anys)), jnp.zeros(shape, jnp.int32))
-    operands = [bits] + [x for k in argmins for x in (jnp.broadcast_to(k, shape), index)]
-    operands += [jnp.broadcast_to(k, shape) for k in mins]
-    inits = [jnp.int32(0)] + [x for k in argmins for x in (jnp.asarray(jnp.inf, k.dtype), jnp.int32(n))]
-    inits += [jnp.asarray(jnp.inf, k.dtype) for k in mins]
-    a_count = len(argmins)
-
-    def combine(a, b):
-        out = [a[0] | b[0]]
-        for j in range(a_count):
-            av, ai, bv, bi = a[1 + 2 * j], a[2 + 2 * j], b[1 + 2 * j], b[2 + 2 * j]
-            first = (av < bv) | ((av == bv) & (ai < bi))  # the lowest value, then the lowest index
-            out += [jnp.where(first, av, bv), jnp.where(first, ai, bi)]
-        out += [jnp.minimum(x, y) for x, y in zip(a[1 + 2 * a_count:], b[1 + 2 * a_count:])]
-        return tuple(out)
-
-    red = jax.lax.reduce(tuple(operands), tuple(inits), combine, (len(shape) - 1,))
-    found = [red[2 + 2 * j] for j in range(a_count)]
-    return (found, list(red[1 + 2 * a_count:]), [((red[0] >> j) & 1) != 0 for j in range(len(anys))])
+    """Over the candidate axis (last): ``jnp.argmin`` of each of ``argmins`` (the lowest index among
+    equal minima), ``jnp.min`` of each of ``mins``, ``jnp.any`` of each of ``anys`` (NaN-free keys).
+    Plain min/any reductions (the argmin as the least index attaining the minimum): on CPU they
+    vectorise, where one variadic reduction (value and index together) runs element by element."""
+    n = jnp.shape((*argmins, *mins, *anys)[0])[-1]
+    index = jnp.arange(n, dtype=jnp.int32)
+    found = []
+    for k in argmins:
+        low = jnp.min(k, axis=-1, keepdims=True)
+        found.append(jnp.min(jnp.where(k == low, index, n), axis=-1))
+    return found, [jnp.min(k, axis=-1) for k in mins], [jnp.any(a, axis=-1) for a in anys]
 
 
 def constrained_minimum(params, state, demand, n_torques, score, constraint: EngineConstraint,
@@ -327,8 +317,7 @@ class Heuristic(AbstractController):
 
     def init(self, params):
         # (charge mode, optimal-line torque at each node of the engine map's speed axis)
-        speeds = params.engine.speed
-        return jnp.zeros((), bool), jax.vmap(lambda w: engine_optimal_torque(params, w, 256))(speeds)
+        return jnp.zeros((), bool), _optimal_line(params)
 
     @staticmethod
     def rule_inputs(params, demand, optimal_line):
@@ -344,27 +333,52 @@ class Heuristic(AbstractController):
         t_opt = jnp.minimum(interp1d(speed, params.engine.speed, optimal_line), t_max)
         return power, engaged, t_max, t_opt, engine_torque_for_demand(params, demand)
 
+    def mode_targets(self, params, demand, optimal_line) -> Control:
+        """The rule's engine state and torque in each mode, leading axis 2: ``[charge, electric first]``
+        (the mode is the only thing the SOC decides)."""
+        power, engaged, t_max, t_opt, t_dem = self.rule_inputs(params, demand, optimal_line)
+        full = demand.acceleration >= self.acceleration_max
+
+        def finish(on, torque):
+            on = (on | full) & engaged & (power >= 0)
+            torque = jnp.where(full, t_max, torque)
+            return on, jnp.where(on, jnp.minimum(torque, t_max), 0.0)
+
+        charge = finish(jnp.ones((), bool), jnp.maximum(t_opt, t_dem))
+        electric = finish(power > self.engine_min_power, jnp.minimum(t_dem, t_max))
+        return Control(engine_on=jnp.stack([charge[0], electric[0]]), engine_torque=jnp.stack([charge[1], electric[1]]))
+
     def target(self, params, state, controller_state, demand):
         """The rule's engine state and torque, and the next controller state."""
         charging, optimal_line = controller_state
-        power, engaged, t_max, t_opt, t_dem = self.rule_inputs(params, demand, optimal_line)
-        charging = jnp.where(state.soc <= self.soc_low, True, jnp.where(state.soc >= self.soc_high, False, charging))
-        on_electric = power > self.engine_min_power
-        torque_electric = jnp.minimum(t_dem, t_max)
-        on = jnp.where(charging, True, on_electric)
-        torque = jnp.where(charging, jnp.maximum(t_opt, t_dem), torque_electric)
-        full = demand.acceleration >= self.acceleration_max
-        on = (on | full) & engaged & (power >= 0)
-        torque = jnp.where(full, t_max, torque)
-        return on, jnp.where(on, jnp.minimum(torque, t_max), 0.0), (charging, optimal_line)
+        charging = _next_mode(self, state.soc, charging)
+        targets = self.mode_targets(params, demand, optimal_line)
+        j = jnp.where(charging, 0, 1)
+        return targets.engine_on[j], targets.engine_torque[j], (charging, optimal_line)
+
+    def rule_table(self, params, demand, optimal_line) -> "RuleTable":
+        """The step's :class:`RuleTable` (what :meth:`step` evaluates that the SOC does not change)."""
+        targets = self.mode_targets(params, demand, optimal_line)
+        points = jax.vmap(drive_stage, in_axes=(None, 0, None), out_axes=_point_axes(0))(params, targets, demand)
+        return RuleTable(targets=targets, points=points, grid=CandidateTable.build(params, demand, self.candidates))
+
+    def step_table(self, params, demand):
+        return self.rule_table(params, demand, _optimal_line(params))
 
     def step(self, params, state, controller_state, demand):
-        on, torque, controller_state = self.target(params, state, controller_state, demand)
-        table = candidate_table(params, demand, self.candidates)
-        target = Control(engine_on=on, engine_torque=torque)
-        controls = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), target, table.controls)
-        r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), step(params, state, target, demand),
-                                   table.results(params, state.soc))
+        charging, optimal_line = controller_state
+        table = demand.candidates
+        if not (isinstance(table, RuleTable) and table.grid.n_torques == self.candidates):
+            table = self.rule_table(params, demand, optimal_line)
+        charging = _next_mode(self, state.soc, charging)
+        j = jnp.where(charging, 0, 1)
+        on, torque = table.targets.engine_on[j], table.targets.engine_torque[j]
+        grid = table.grid
+        controls = Control(engine_on=jnp.concatenate([on[None], grid.controls.engine_on]),
+                           engine_torque=jnp.concatenate([torque[None], grid.controls.engine_torque]))
+        r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
+                                   battery_stage(params, state.soc, _candidate(table.points, j)),
+                                   grid.results(params, state.soc))
         admissible = r.feasible & (r.motor_power <= self.discharge_power_max) & (r.motor_power >= -self.charge_power_max)
         distance = jnp.abs(controls.engine_torque - torque) + 1e4 * (controls.engine_on != on)
         big = jnp.inf
@@ -372,8 +386,27 @@ class Heuristic(AbstractController):
             argmins=(jnp.where(admissible, distance, big), jnp.where(r.feasible, distance, big)),
             anys=(admissible, r.feasible))
         pick = jnp.where(any_admissible, best_admissible, jnp.where(any_feasible, best_feasible, 0))
-        # a plain Control: the simulator evaluates its step again, as before issue 17 (handing over r[pick]
-        # would be a little faster, but the step of one control and that of the batch may round differently,
-        # and where the rule's torque is exactly the full-load torque that flips the saturation flag)
-        chosen = Control(engine_on=controls.engine_on[pick], engine_torque=controls.engine_torque[pick])
-        return chosen, controller_state
+        # the chosen candidate's step comes with it (the rule's target's too: its drive stage is in the table)
+        return Decision(engine_on=controls.engine_on[pick], engine_torque=controls.engine_torque[pick],
+                        result=jax.tree_util.tree_map(lambda a: a[pick], r)), (charging, optimal_line)
+
+
+def _optimal_line(params):
+    """Optimal-BSFC-line torque (N m) at each node of the engine map's speed axis."""
+    return jax.vmap(lambda w: engine_optimal_torque(params, w, 256))(params.engine.speed)
+
+
+def _next_mode(h: Heuristic, soc, charging):
+    """The charge mode after the SOC hysteresis: set at ``soc_low``, reset at ``soc_high``."""
+    return jnp.where(soc <= h.soc_low, True, jnp.where(soc >= h.soc_high, False, charging))
+
+
+class RuleTable(eqx.Module):
+    """:class:`Heuristic`'s step table: the rule's target in each mode (``targets``, leading axis 2:
+    charge, electric first) with its drive stage (``points``, per-step fields stored once), and the
+    :class:`~hevjax._powertrain.CandidateTable` of its ``candidates`` grid torques (``grid``)."""
+
+    targets: Control
+    points: DrivePoint
+    grid: CandidateTable
+

@@ -47,7 +47,8 @@ from ._powertrain import (
     soc_derivative_current,
     step,
 )
-from ._simulate import length_buckets, map_buckets, simulate_per_cycle
+from ._packing import pack_cycles
+from ._simulate import bucket_threads, length_buckets, map_buckets, simulate_per_cycle
 
 _UNMET = Status.DEMAND_UNMET
 __all__ = ["admissible", "demand_impossible"]  # re-exported from hevjax._control
@@ -126,12 +127,14 @@ def equivalence_factor(params, costate):
 
 def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16, costate_range=(-2.0, 0.0),
               soc_tolerance: float = 0.002, bucket_steps: int = 1200, candidates: str = "all",
-              progress=None, threads: int | None = None) -> dict:
+              progress=None, threads: int | None = None, pack: bool = True) -> dict:
     """Co-state per cycle by bisection on the final SOC; returns NumPy arrays per cycle.
 
     ``candidates``: see :class:`PMP`. ``threads``: the length buckets' bisections run side by side
     on this many threads (:func:`hevjax.map_buckets`; default one per CPU core; the result does
     not depend on it). ``progress(bucket, iteration)`` may be called from those threads.
+    ``pack``: the cycles laid end to end in lanes (:func:`hevjax.pack_cycles`, one part per thread)
+    instead of length buckets of ``bucket_steps``.
 
     ``reachable``: the target lies between the final SOCs at the two ends of
     ``costate_range``; ``converged``: the final SOC is within ``soc_tolerance``.
@@ -144,16 +147,21 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
     lam = np.zeros(n)
     final = np.zeros(n)
     reachable = np.zeros(n, bool)
-    buckets = length_buckets(cycles, bucket_steps)
+    if pack:
+        buckets = pack_cycles(cycles, parts=bucket_threads(len(cycles), threads))
+    else:
+        buckets = length_buckets(cycles, bucket_steps)
     number = {int(idx[0]): b for b, (idx, _) in enumerate(buckets)}
 
     def bisect(idx, batch):  # one bucket's bisection (the buckets run side by side: map_buckets)
         b, m = number[int(idx[0])], len(idx)
+        extra = batch.n_steps.shape[0] - m  # a packed part's unused padding cycles
 
         def run(values):
+            values = np.concatenate([values, np.full(extra, values[0])]) if extra else values
             s = simulate_per_cycle(params, PMP(costate=jnp.asarray(values), n_torques=n_torques,
                                                candidates=candidates), batch).summary
-            return np.asarray(s.soc_final)
+            return np.asarray(s.soc_final)[:m]
 
         lo = np.full(m, costate_range[0])  # most negative: charges most, highest final SOC
         hi = np.full(m, costate_range[1])

@@ -41,6 +41,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._control import AbstractController, Decision
 from ._cycles import CycleBatch
+from ._packing import PackedBatch, gather_steps, pack_cycles
 from ._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, pathway_energies
 from ._params import VehicleParams
 from ._programs import cached_program
@@ -51,6 +52,7 @@ from ._sharding import (
     pad_leading,
     padded_size,
     replicate,
+    resolve_devices,
     shard_leading,
     sharding_mesh,
     unpad,
@@ -117,23 +119,60 @@ def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory, p
     demand = cycle_demand(params, speed, slope)
     n = speed.shape[0] - 1
     valid = jnp.arange(n) < n_steps
+    summary, traj, _ = _scan_lane(params, controller, demand, valid, soc0, trajectory, precompute, lanes)
+    summary = _summary(params, summary, n_steps)
+    return summary, traj, valid
+
+
+def _record_names(controller, cstate) -> tuple:
+    return tuple(sorted(controller.rule_counts(cstate)))
+
+
+def _scan_lane(params, controller, demand, valid, soc0, trajectory, precompute, lanes, packed=None):
+    """The loop over one lane's steps: a cycle (``packed=None``), or cycles laid end to end
+    (``packed``: per step ``first``, ``last``, ``slot``, ``soc0`` and, for one controller per
+    cycle, ``controller``; and the static ``slots``; see :mod:`hevjax._packing`). Returns the
+    totals (a dict; for ``packed`` a ``(slots, fields)`` record per cycle), the trajectory and
+    the final carry's controller state."""
+    n = valid.shape[0]
     dt = params.time_step
     zero = jnp.zeros_like(params.soc_initial)
     zero_i = jnp.zeros((), jnp.int32)
-    soc0 = jnp.asarray(soc0, zero.dtype)
-    state0 = PowertrainState(soc=soc0, engine_on=jnp.zeros((), bool))
-    # the running totals, packed so that a step updates each kind in one operation (bit for bit the
-    # sums of before): floats added, counts added, the SOC range, the OR of the Status bits
+    per_step = packed is not None and packed.get("controller") is not None
+    one_ctrl = jax.tree_util.tree_map(lambda a: a[0], packed["controller"]) if per_step else controller
     n_bins = len(DWELL_BIN_EDGES_S) - 1
-    acc0 = dict(sums=jnp.zeros(len(_SUMS) + len(PATHWAY_KEYS), zero.dtype),
-                counts=jnp.zeros(len(_COUNTS) + n_bins, jnp.int32), soc_min=soc0, soc_max=soc0,
-                last_event=zero_i - 1, status=zero_i)
     edges = jnp.asarray(DWELL_BIN_EDGES_S[1:-1], zero.dtype)
 
+    def start(soc, ctrl):
+        # the state, the controller state and the running totals at a cycle's start, packed so that a
+        # step updates each kind in one operation (bit for bit the sums of before): floats added, counts
+        # added, the SOC range, the OR of the Status bits
+        soc = jnp.asarray(soc, zero.dtype)
+        acc = dict(sums=jnp.zeros(len(_SUMS) + len(PATHWAY_KEYS), zero.dtype),
+                   counts=jnp.zeros(len(_COUNTS) + n_bins, jnp.int32), soc_min=soc, soc_max=soc,
+                   last_event=zero_i - 1, status=zero_i)
+        return PowertrainState(soc=soc, engine_on=jnp.zeros((), bool)), ctrl.init(params), acc
+
+    if packed is None:
+        carry0 = start(soc0, controller)
+    else:
+        state0, cstate0, acc0 = start(packed["soc0"][0], one_ctrl)
+        names = _record_names(one_ctrl, cstate0)
+        width = len(_record(acc0, state0, one_ctrl.rule_counts(cstate0), names))
+        carry0 = (state0, cstate0, acc0, jnp.zeros((packed["slots"], width), zero.dtype))
+
     def body(carry, x):
-        state, cstate, acc = carry
-        d, ok, k = x
-        control, cstate_new = controller.step(params, state, cstate, d)
+        if packed is None:
+            (state, cstate, acc), (d, ok, k) = carry, x
+            ctrl = controller
+        else:
+            (state, cstate, acc, records), (d, ok, k, first, last, slot, soc_k, ctrl_k) = carry, x
+            ctrl = ctrl_k if per_step else controller
+            fresh = start(soc_k, ctrl) if per_step else (PowertrainState(soc=soc_k, engine_on=state0.engine_on),
+                                                          cstate0, dict(acc0, soc_min=soc_k, soc_max=soc_k))
+            state, cstate, acc = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), fresh,
+                                                        (state, cstate, acc))
+        control, cstate_new = ctrl.step(params, state, cstate, d)
         # a Decision carries its step, evaluated while the controller chose it (hevjax._control.Decision)
         r = control.result if precompute and isinstance(control, Decision) else step(params, state, control, d)
         new = PowertrainState(soc=r.soc, engine_on=r.engine_on)
@@ -158,13 +197,19 @@ def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory, p
                    soc_max=jnp.maximum(acc["soc_max"], state_next.soc),
                    last_event=jnp.where(event, k, acc["last_event"]),
                    status=acc["status"] | jnp.where(ok, r.status, 0))
-        return (state_next, cstate_next, acc), (r if trajectory else None)
+        out = r if trajectory else None
+        if packed is None:
+            return (state_next, cstate_next, acc), out
+        rec = _record(acc, state_next, ctrl.rule_counts(cstate_next), names)
+        records = records.at[slot].set(jnp.where(last & ok, rec, records[slot]))
+        return (state_next, cstate_next, acc, records), out
 
-    carry0 = (state0, controller.init(params), acc0)
-    table_bytes = _table_bytes(params, controller, demand) if precompute else 0
+    k_all = jnp.arange(n, dtype=jnp.int32)
+    extra_xs = () if packed is None else (packed["first"], packed["last"], packed["slot"], packed["soc0"],
+                                          packed["controller"] if per_step else None)
+    table_bytes = _table_bytes(params, one_ctrl, demand) if precompute else 0
     if table_bytes == 0:  # nothing precomputed: each step builds what it needs
-        xs = (demand, valid, jnp.arange(n, dtype=jnp.int32))
-        (state, cstate, acc), traj = jax.lax.scan(body, carry0, xs)
+        carry, traj = jax.lax.scan(body, carry0, (demand, valid, k_all) + extra_xs)
     else:
         # blocks of steps: the step tables of a block at once (vectorised over steps and candidates),
         # then the loop over the block's steps reads them (they cross the inner loop's boundary, so
@@ -178,33 +223,98 @@ def _simulate_one(params, controller, speed, slope, n_steps, soc0, trajectory, p
             a = jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)]) if extra else a
             return a.reshape((n_blocks, steps) + a.shape[1:])
 
-        padded = jnp.arange(n_blocks * steps, dtype=jnp.int32)  # padding: masked steps (k >= n >= n_steps)
+        # padding: masked steps (k >= n), which record nothing
+        padded_k = jnp.arange(n_blocks * steps, dtype=jnp.int32)
+        valid_b = jnp.concatenate([valid, jnp.zeros(extra, bool)]) if extra else valid
 
         def outer(carry, x):
-            d, k = x
-            tables = jax.vmap(controller.step_table, in_axes=(None, 0))(params, d)
+            d, k, ok, rest = x
+            if per_step:
+                tables = jax.vmap(lambda c, dd: c.step_table(params, dd))(rest[-1], d)
+            else:
+                tables = jax.vmap(controller.step_table, in_axes=(None, 0))(params, d)
             d = Demand(speed=d.speed, acceleration=d.acceleration, slope=d.slope, gear=d.gear, candidates=tables)
-            return jax.lax.scan(body, carry, (d, k < n_steps, k))
+            return jax.lax.scan(body, carry, (d, ok, k) + rest)
 
-        (state, cstate, acc), traj = jax.lax.scan(outer, carry0, (jax.tree_util.tree_map(blocked, demand),
-                                                                  padded.reshape(n_blocks, steps)))
+        xs = (jax.tree_util.tree_map(blocked, demand), padded_k.reshape(n_blocks, steps),
+              valid_b.reshape(n_blocks, steps), jax.tree_util.tree_map(blocked, extra_xs))
+        carry, traj = jax.lax.scan(outer, carry0, xs)
         traj = jax.tree_util.tree_map(lambda a: a.reshape((n_blocks * steps,) + a.shape[2:])[:n], traj)
-    sums = dict(zip(_SUMS + PATHWAY_KEYS, acc["sums"]))
-    counts = dict(zip(_COUNTS, acc["counts"]))
-    summary = Summary(fuel=sums["fuel"], distance=sums["distance"], duration=n_steps * dt, soc_initial=soc0,
-                      soc_final=state.soc, soc_min=acc["soc_min"], soc_max=acc["soc_max"],
-                      engine_events=counts["events"], dwell_histogram=acc["counts"][len(_COUNTS):],
-                      short_dwells=counts["short"], engine_on_time=sums["on_time"], unmet_steps=counts["unmet"],
-                      infeasible_steps=counts["infeasible"], saturated_steps=counts["saturated"],
-                      status=acc["status"], pathway={key: sums[key] for key in PATHWAY_KEYS},
-                      rules=controller.rule_counts(cstate))
-    return summary, traj, valid
+    if packed is not None:
+        return carry[3], traj, names
+    state, cstate, acc = carry
+    totals = dict(acc, soc_initial=jnp.asarray(soc0, zero.dtype), soc_final=state.soc,
+                  rules=controller.rule_counts(cstate))
+    return totals, traj, None
+
+
+def _record(acc, state, rules: dict, names) -> jax.Array:
+    """A cycle's totals as one vector (counts exact in floating point): sums, counts, SOC min, max,
+    final, the Status bits, the rule counters (in the order of ``names``)."""
+    dtype = acc["sums"].dtype
+    scalars = [acc["soc_min"], acc["soc_max"], state.soc, acc["status"].astype(dtype)]
+    return jnp.concatenate([acc["sums"], acc["counts"].astype(dtype), jnp.stack(scalars).astype(dtype),
+                            jnp.stack([rules[k] for k in names]).astype(dtype) if names else jnp.zeros(0, dtype)])
+
+
+def _unrecord(rec, names) -> dict:
+    """:func:`_record`'s vectors (leading axes kept) back to the totals of :func:`_scan_lane`."""
+    s, c = len(_SUMS) + len(PATHWAY_KEYS), len(_COUNTS) + len(DWELL_BIN_EDGES_S) - 1
+    i = jnp.int32
+    return dict(sums=rec[..., :s], counts=rec[..., s:s + c].astype(i), soc_min=rec[..., s + c],
+                soc_max=rec[..., s + c + 1], soc_final=rec[..., s + c + 2], status=rec[..., s + c + 3].astype(i),
+                rules={k: rec[..., s + c + 4 + j].astype(i) for j, k in enumerate(names)})
+
+
+def _summary(params, totals: dict, n_steps) -> Summary:
+    sums = dict(zip(_SUMS + PATHWAY_KEYS, jnp.moveaxis(totals["sums"], -1, 0)))
+    counts = totals["counts"]
+    c = dict(zip(_COUNTS, jnp.moveaxis(counts[..., :len(_COUNTS)], -1, 0)))
+    return Summary(fuel=sums["fuel"], distance=sums["distance"], duration=n_steps * params.time_step,
+                   soc_initial=totals["soc_initial"], soc_final=totals["soc_final"], soc_min=totals["soc_min"],
+                   soc_max=totals["soc_max"], engine_events=c["events"], dwell_histogram=counts[..., len(_COUNTS):],
+                   short_dwells=c["short"], engine_on_time=sums["on_time"], unmet_steps=c["unmet"],
+                   infeasible_steps=c["infeasible"], saturated_steps=c["saturated"], status=totals["status"],
+                   pathway={key: sums[key] for key in PATHWAY_KEYS}, rules=totals["rules"])
+
+
+def _run_packed(params, controller, cycles: PackedBatch, trajectory, soc0, per_cycle, precompute):
+    if trajectory:
+        raise ValueError("trajectory = True with a PackedBatch; allowed: summaries only (use a CycleBatch "
+                         "for trajectories)")
+    demand = jax.vmap(cycle_demand, in_axes=(None, 0, 0))(params, cycles.speed, cycles.slope)
+    lane_demand = gather_steps(demand, cycles)
+    c = jnp.maximum(cycles.cycle, 0)
+    valid = cycles.cycle >= 0
+    first = valid & (cycles.step == 0)
+    last = valid & (cycles.step == cycles.n_steps[c] - 1)
+    per_step = jax.tree_util.tree_map(lambda a: a[c], controller) if per_cycle else None
+    lanes = cycles.cycle.shape[0]
+
+    def lane(d, ok, f, la, sl, s0, ctrl):
+        packed = dict(first=f, last=la, slot=sl, soc0=s0, controller=ctrl, slots=cycles.slots)
+        return _scan_lane(params, controller, d, ok, None, False, precompute, lanes, packed)
+
+    names = None
+
+    def lane_records(*a):
+        nonlocal names
+        records, _, names = lane(*a)
+        return records
+
+    records = jax.vmap(lane_records)(lane_demand, valid, first, last, cycles.slot, soc0[c], per_step)
+    totals = _unrecord(records[cycles.lane, cycles.slot_of], names)
+    totals["soc_initial"] = soc0
+    return Solution(summary=_summary(params, totals, cycles.n_steps), trajectory=None,
+                    mask=cycles.step < cycles.n_steps[c])
 
 
 def _run(params, controller, cycles, trajectory, initial_soc, per_cycle=False, precompute=True):
     params = controller.prepare(params)
     soc0 = params.soc_initial if initial_soc is None else initial_soc
     soc0 = jnp.broadcast_to(jnp.asarray(soc0, params.soc_initial.dtype), cycles.n_steps.shape)
+    if isinstance(cycles, PackedBatch):
+        return _run_packed(params, controller, cycles, trajectory, soc0, per_cycle, precompute)
     one = lambda *a: _simulate_one(*a, trajectory, precompute, cycles.n_steps.shape[0])  # noqa: E731
     summary, traj, mask = jax.vmap(one, in_axes=(None, 0 if per_cycle else None, 0, 0, 0, 0))(
         params, controller, cycles.speed, cycles.slope, cycles.n_steps, soc0)
@@ -245,6 +355,14 @@ def _on_cycle_axis(mesh, cycles, controller, per_cycle, initial_soc):
     return n, cycles, controller, initial_soc
 
 
+def _mesh(devices, cycles, *trees):
+    """:func:`hevjax._sharding.sharding_mesh`; a :class:`~hevjax.PackedBatch` runs unsharded (its lanes
+    are not split over devices: :func:`simulate_cycles` uses length buckets with several devices)."""
+    if isinstance(cycles, PackedBatch):
+        return None
+    return sharding_mesh(devices, *trees, cycles)
+
+
 def _check_initial_soc(params, initial_soc) -> None:
     """``ValueError`` for a (concrete) initial SOC outside the SOC window: the step keeps the SOC in
     the window from any state inside it, and only from there."""
@@ -276,7 +394,7 @@ def simulate(params: VehicleParams, controller: AbstractController, cycles: Cycl
     step at a time, as before they existed: the same results, for benchmarks.
     """
     _check_initial_soc(params, initial_soc)
-    mesh = sharding_mesh(devices, params, controller, cycles, initial_soc)
+    mesh = _mesh(devices, cycles, params, controller, initial_soc)
     if mesh is None:
         return _simulate(params, controller, cycles, trajectory, initial_soc, precompute)
     n, cycles, controller, initial_soc = _on_cycle_axis(mesh, cycles, controller, False, initial_soc)
@@ -291,7 +409,7 @@ def simulate_per_cycle(params: VehicleParams, controllers: AbstractController, c
     carries the cycle axis (a co-state per cycle, a replayed control sequence per cycle).
     ``devices``, ``precompute``: as :func:`simulate` (padding repeats the last cycle's controller)."""
     _check_initial_soc(params, initial_soc)
-    mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
+    mesh = _mesh(devices, cycles, params, controllers, initial_soc)
     if mesh is None:
         return _simulate_per_cycle(params, controllers, cycles, trajectory, initial_soc, precompute)
     n, cycles, controllers, initial_soc = _on_cycle_axis(mesh, cycles, controllers, True, initial_soc)
@@ -310,7 +428,7 @@ def simulate_sweep(params: VehicleParams, controllers: AbstractController, cycle
     are not batched over them).
     """
     _check_initial_soc(params, initial_soc)
-    mesh = sharding_mesh(devices, params, controllers, cycles, initial_soc)
+    mesh = _mesh(devices, cycles, params, controllers, initial_soc)
     if mesh is None:
         return _simulate_sweep(params, controllers, cycles, initial_soc, precompute)
     m = leading_size(controllers)
@@ -332,7 +450,7 @@ def simulate_initial_soc(params: VehicleParams, controller: AbstractController, 
     ``devices``: as :func:`simulate` (the cycle axis is sharded). ``precompute``: as :func:`simulate`
     (the step tables do not depend on the SOC and are evaluated once for every run)."""
     _check_initial_soc(params, initial_socs)
-    mesh = sharding_mesh(devices, params, controller, cycles, initial_socs)
+    mesh = _mesh(devices, cycles, params, controller, initial_socs)
     if mesh is None:
         return _simulate_initial_soc(params, controller, cycles, initial_socs, per_cycle, precompute)
     n, cycles, controller, _ = _on_cycle_axis(mesh, cycles, controller, per_cycle, None)
@@ -415,7 +533,7 @@ def map_buckets(fn, buckets: list, threads: int | None = None) -> list:
 
 def simulate_cycles(params: VehicleParams, controller: AbstractController, cycles: list, *,
                     bucket_steps: int = 600, runner=None, per_cycle: bool = False, devices=None,
-                    threads: int | None = None, **kwargs) -> Summary:
+                    threads: int | None = None, pack: bool | None = None, **kwargs) -> Summary:
     """:func:`simulate` (or ``runner``, e.g. :func:`simulate_initial_soc`) over a list of cycles in
     length buckets; the summaries are put back in the order of ``cycles`` (cycle axis last).
 
@@ -424,7 +542,12 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
     this module shard over all devices by default; see :func:`simulate`). ``threads``: the
     buckets run side by side on this many threads (default: one per CPU core; see
     :func:`map_buckets`; the results do not depend on it). The cycles must be sampled at the
-    vehicle's time step (:func:`hevjax.check_time_step`)."""
+    vehicle's time step (:func:`hevjax.check_time_step`).
+
+    ``pack``: lay the cycles end to end in lanes (:func:`hevjax.pack_cycles`: one program, one
+    part per thread, a few per cent of padding) instead of length buckets of ``bucket_steps``.
+    Default (``None``): packed with one JAX device and this module's runners, else buckets. The
+    summaries are the same either way (each cycle is computed by the same operations)."""
     from ._cycles import check_time_step
 
     check_time_step(cycles, params)
@@ -435,11 +558,25 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
     elif per_cycle:
         kwargs["per_cycle"] = True
 
-    def run(idx, batch):
-        ctrl = (jax.tree_util.tree_map(lambda x: x[jnp.asarray(idx)], controller) if per_cycle else controller)
-        return runner(params, ctrl, batch, **kwargs).summary
+    if pack is None:
+        pack = runner in _PACKABLE and len(resolve_devices(devices)) == 1
+    if pack and runner not in _PACKABLE:
+        raise ValueError(f"pack = True with runner {getattr(runner, '__name__', runner)!r}; allowed: one of "
+                         f"{sorted(f.__name__ for f in _PACKABLE)} (or pack = False: length buckets)")
 
-    buckets = length_buckets(cycles, bucket_steps)
+    def run(idx, batch):
+        n = batch.n_steps.shape[0]  # a packed part may hold unused padding cycles after its own
+        full = np.concatenate([idx, np.full(n - len(idx), idx[0])]) if n > len(idx) else idx
+        ctrl = (jax.tree_util.tree_map(lambda x: x[jnp.asarray(full)], controller) if per_cycle else controller)
+        summary = runner(params, ctrl, batch, **kwargs).summary
+        lead = summary.fuel.ndim - 1
+        return jax.tree_util.tree_map(lambda a: jax.lax.slice_in_dim(a, 0, len(idx), axis=lead)
+                                      if a.ndim > lead and a.shape[lead] == n else a, summary)
+
+    if pack:
+        buckets = pack_cycles(cycles, parts=bucket_threads(len(cycles), threads))
+    else:
+        buckets = length_buckets(cycles, bucket_steps)
     parts = map_buckets(run, buckets, threads)
     order = [idx for idx, _ in buckets]
     inverse = np.argsort(np.concatenate(order))
@@ -451,3 +588,6 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
         return leaves[0]
 
     return jax.tree_util.tree_map(merge, *parts)
+
+
+_PACKABLE = (simulate, simulate_per_cycle, simulate_sweep, simulate_initial_soc)
