@@ -5,14 +5,15 @@ Reports compile time apart from run time (``jax.block_until_ready``, best of
 the ratio to a plain NumPy per-step loop of the same heuristic
 (``experiments/numpy_heuristic.py``) timed in the same run.
 
-Thermal runs as one padded batch; the heuristic and ECMS run in length buckets of
-600 steps (``hevjax.simulate_cycles``), which is what ``hevjax compare`` does.
-The heuristic and ECMS are timed twice, interleaved: with the step tables
-precomputed before the loop over time (the default since issue 17) and with
-``precompute=False`` (the candidates evaluated in the step, the chosen control's
-step evaluated again, as before issue 17): every such figure is printed beside
-that baseline, with the ratio, and the two runs' summaries are checked to agree
-to 1e-12.
+Thermal runs as one padded batch; the heuristic and ECMS run through
+``hevjax.simulate_cycles``, which is what ``hevjax compare`` does. They are timed twice,
+interleaved: as ``simulate_cycles`` runs them by default since issue 17 (the cycles packed
+end to end in lanes, ``hevjax.pack_cycles``; the step tables precomputed before the loop
+over time) and as before issue 17 (``pack=False``: length buckets of 600 steps;
+``precompute=False``: the candidates evaluated in the step, the chosen control's step
+evaluated again): every such figure is printed beside that baseline, with the ratio, and
+the two runs' summaries are checked to agree to 1e-12. (``experiments/bench_previous.py``
+compares with the previous implementation itself.)
 """
 
 import argparse
@@ -92,14 +93,14 @@ def main():
 
     th_compile, th_run = _time(lambda: hevjax.simulate(params, hevjax.Thermal(), batch), args.repeat)
     he, he_out = _time_pair(lambda pre: hevjax.simulate_cycles(params, heuristic, cycles, bucket_steps=600,
-                                                               precompute=pre), args.repeat)
+                                                               precompute=pre, pack=pre), args.repeat)
     (he_compile, he_run), (he_base_compile, he_base_run) = he[True], he[False]
     s0 = 2.6 if args.ecms_s0 is None else args.ecms_s0
     e = hevjax.load_strategy_config().ecms
     ecms = hevjax.ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(e.kp), psi=jnp.asarray(e.psi), n_torques=e.torques)
     n_ecms = hevjax.candidate_count(e.torques)
     ec, ec_out = _time_pair(lambda pre: hevjax.simulate_cycles(params, ecms, cycles, bucket_steps=600,
-                                                               precompute=pre), args.repeat)
+                                                               precompute=pre, pack=pre), args.repeat)
     (ec_compile, ec_run), (ec_base_compile, ec_base_run) = ec[True], ec[False]
 
     model = NumpyModel(params)
@@ -139,7 +140,7 @@ def main():
         ratio_numpy_heuristic_to_jax_thermal_plus_heuristic=np_full / (th_run + he_run))
     for k, v in result.items():
         print(f"{k:52s} {v:.4g}" if isinstance(v, float) else f"{k:52s} {v}")
-    print(f"\n{'beside the baseline (precompute=False), same run':52s} {'new':>10s} {'baseline':>10s} {'ratio':>7s}")
+    print(f"\n{'beside the baseline (pack=False, precompute=False), same run':52s} {'new':>10s} {'baseline':>10s} {'ratio':>7s}")
     for name in ("heuristic", "ecms"):
         for what, unit in (("compile_s", "s"), ("run_s", "s"), ("cycle_steps_per_s", "/s")):
             new, old = result[f"{name}_{what}"], result[f"{name}_baseline_{what}"]
