@@ -44,7 +44,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from ._control import admissible, demand_impossible, least_unmet
 from ._derived import cached_ecms_factor
@@ -331,6 +330,7 @@ def _descend(params, cycles, relaxation, z, *, describe, project, judge, mask=No
     ``describe(z) -> dict`` of named parameters; ``project(z) -> z`` after every step;
     ``judge(z) -> exact summary`` (three exact runs); ``soc_offsets``: see :func:`_bucket_lagrangian`
     (each value-and-gradient then costs ``1 + len(soc_offsets)`` strategy evaluations)."""
+    import optax  # imported here: its import takes 0.1 s, and few commands need it
     from ._simulate import fuel_l_per_100km
 
     t_start = time.perf_counter()

@@ -39,7 +39,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Float
 
 from ._artefact import (FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_arrays, load_npz, one_of, save_npz,
@@ -358,6 +357,7 @@ def fit_sdp_policy(sdp_map: SDPMap, params, *, hidden=(64, 64, 64), steps: int =
     ``loss_grid_final`` (the sampling-weighted loss over all grid states) and the
     :func:`grid_agreement`.
     """
+    import optax  # imported here: its import takes 0.1 s, and few commands need it
     sdp_map.check(params)
     if dtype not in _DTYPES:
         raise ValueError(f"dtype {dtype!r}; allowed: {', '.join(_DTYPES)}")

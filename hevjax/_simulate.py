@@ -567,10 +567,12 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
     def run(idx, batch):
         n = batch.n_steps.shape[0]  # a packed part may hold unused padding cycles after its own
         full = np.concatenate([idx, np.full(n - len(idx), idx[0])]) if n > len(idx) else idx
-        ctrl = (jax.tree_util.tree_map(lambda x: x[jnp.asarray(full)], controller) if per_cycle else controller)
-        summary = runner(params, ctrl, batch, **kwargs).summary
+        # host-side slicing and merging (NumPy): no small programs to compile in a new process
+        ctrl = (jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[full]), controller) if per_cycle
+                else controller)
+        summary = jax.tree_util.tree_map(np.asarray, runner(params, ctrl, batch, **kwargs).summary)
         lead = summary.fuel.ndim - 1
-        return jax.tree_util.tree_map(lambda a: jax.lax.slice_in_dim(a, 0, len(idx), axis=lead)
+        return jax.tree_util.tree_map(lambda a: np.take(a, np.arange(len(idx)), axis=lead)
                                       if a.ndim > lead and a.shape[lead] == n else a, summary)
 
     if pack:
@@ -584,8 +586,8 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
 
     def merge(*leaves):
         if leaves[0].ndim > lead and leaves[0].shape[lead] == len(order[0]):
-            return jnp.take(jnp.concatenate(leaves, axis=lead), inverse, axis=lead)
-        return leaves[0]
+            return jnp.asarray(np.take(np.concatenate(leaves, axis=lead), inverse, axis=lead))
+        return jnp.asarray(leaves[0])
 
     return jax.tree_util.tree_map(merge, *parts)
 
