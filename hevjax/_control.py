@@ -143,8 +143,9 @@ def least_unmet(results, allowed=None, *, best=None, any_allowed=None) -> jax.Ar
 def _candidate_reduce(argmins=(), mins=(), anys=()):
     """Over the candidate axis (last): ``jnp.argmin`` of each of ``argmins`` (the lowest index among
     equal minima), ``jnp.min`` of each of ``mins``, ``jnp.any`` of each of ``anys`` (NaN-free keys).
-    Plain min/any reductions (the argmin as the least index attaining the minimum): on CPU they
-    vectorise, where one variadic reduction (value and index together) runs element by element."""
+    Plain min/any reductions, the argmin as the least index attaining the minimum (the index
+    ``argmin`` gives); on random100 about as fast as one variadic reduction of all of them
+    (docs/performance.md), and simpler."""
     n = jnp.shape((*argmins, *mins, *anys)[0])[-1]
     index = jnp.arange(n, dtype=jnp.int32)
     found = []

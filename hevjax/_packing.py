@@ -51,13 +51,7 @@ def lane_layout(n_steps, lane_steps: int | None = None, quantum: int = LANE_QUAN
     (default: the longest cycle, rounded up to a multiple of ``quantum``). Returns the cycles
     (indices) of each lane, in lane order."""
     n = np.asarray(n_steps, int)
-    if n.size == 0:
-        raise ValueError("pack_cycles: no cycles; allowed: at least one")
-    if np.any(n < 1):
-        raise ValueError(f"pack_cycles: a cycle of {int(n.min())} steps; allowed: at least 1 step")
-    length = int(-(-int(n.max()) // quantum) * quantum) if lane_steps is None else int(lane_steps)
-    if length < n.max():
-        raise ValueError(f"pack_cycles: lane_steps = {length}; allowed: >= the longest cycle ({int(n.max())} steps)")
+    length = _lane_length(n, lane_steps, quantum)
     free = np.zeros(0, int)
     lanes: list[list[int]] = []
     for i in np.argsort(-n, kind="stable"):
@@ -73,6 +67,18 @@ def lane_layout(n_steps, lane_steps: int | None = None, quantum: int = LANE_QUAN
     return lanes
 
 
+def _lane_length(n: np.ndarray, lane_steps: int | None, quantum: int) -> int:
+    """The lanes' length in steps (see :func:`lane_layout`), the cycles' lengths ``n`` checked."""
+    if n.size == 0:
+        raise ValueError("pack_cycles: no cycles; allowed: at least one")
+    if np.any(n < 1):
+        raise ValueError(f"pack_cycles: a cycle of {int(n.min())} steps; allowed: at least 1 step")
+    length = int(-(-int(n.max()) // quantum) * quantum) if lane_steps is None else int(lane_steps)
+    if length < n.max():
+        raise ValueError(f"pack_cycles: lane_steps = {length}; allowed: >= the longest cycle ({int(n.max())} steps)")
+    return length
+
+
 def pack_cycles(cycles: list, *, lane_steps: int | None = None, parts: int = 1,
                 quantum: int = LANE_QUANTUM) -> list[tuple[np.ndarray, PackedBatch]]:
     """``cycles`` (host :class:`~hevjax.Cycle` list, one time step) packed into lanes of
@@ -86,7 +92,7 @@ def pack_cycles(cycles: list, *, lane_steps: int | None = None, parts: int = 1,
         raise ValueError(f"pack_cycles: parts = {parts}; allowed: an integer >= 1")
     n = np.array([c.n_steps for c in cycles])
     lanes = lane_layout(n, lane_steps, quantum)
-    length = int(-(-int(n.max()) // quantum) * quantum) if lane_steps is None else int(lane_steps)
+    length = _lane_length(n, lane_steps, quantum)
     parts = max(1, min(int(parts), len(lanes)))
     groups = [lanes[p::parts] for p in range(parts)]  # round robin: the parts' loads stay close
     per_part = max(len(g) for g in groups)
@@ -111,7 +117,6 @@ def pack_cycles(cycles: list, *, lane_steps: int | None = None, parts: int = 1,
                 slt[li, at:at + k] = s
                 lane_of[local[i]], slot_of[local[i]] = li, s
                 at += k
-            slt[li, at:] = len(lane) - 1 if lane else 0
         members = [cycles[i] for i in idx] + [cycles[int(idx[0])]] * (n_cycles - len(idx))
         if len(members) > len(idx):  # unused padding cycles: recorded nowhere, in an unused slot of lane 0
             lane_of[len(idx):], slot_of[len(idx):] = 0, slots

@@ -132,8 +132,8 @@ def _scan_lane(params, controller, demand, valid, soc0, trajectory, precompute, 
     """The loop over one lane's steps: a cycle (``packed=None``), or cycles laid end to end
     (``packed``: per step ``first``, ``last``, ``slot``, ``soc0`` and, for one controller per
     cycle, ``controller``; and the static ``slots``; see :mod:`hevjax._packing`). Returns the
-    totals (a dict; for ``packed`` a ``(slots, fields)`` record per cycle), the trajectory and
-    the final carry's controller state."""
+    totals (a dict; for ``packed`` a ``(slots, fields)`` record per cycle, see :func:`_record`),
+    the trajectory and, for ``packed``, the names of the records' rule counters (else ``None``)."""
     n = valid.shape[0]
     dt = params.time_step
     zero = jnp.zeros_like(params.soc_initial)
@@ -291,22 +291,18 @@ def _run_packed(params, controller, cycles: PackedBatch, trajectory, soc0, per_c
     per_step = jax.tree_util.tree_map(lambda a: a[c], controller) if per_cycle else None
     lanes = cycles.cycle.shape[0]
 
+    names = []  # the records' rule counters, known once the lane is traced
+
     def lane(d, ok, f, la, sl, s0, ctrl):
         packed = dict(first=f, last=la, slot=sl, soc0=s0, controller=ctrl, slots=cycles.slots)
-        return _scan_lane(params, controller, d, ok, None, False, precompute, lanes, packed)
-
-    names = None
-
-    def lane_records(*a):
-        nonlocal names
-        records, _, names = lane(*a)
+        records, _, lane_names = _scan_lane(params, controller, d, ok, None, False, precompute, lanes, packed)
+        names[:] = lane_names
         return records
 
-    records = jax.vmap(lane_records)(lane_demand, valid, first, last, cycles.slot, soc0[c], per_step)
-    totals = _unrecord(records[cycles.lane, cycles.slot_of], names)
+    records = jax.vmap(lane)(lane_demand, valid, first, last, cycles.slot, soc0[c], per_step)
+    totals = _unrecord(records[cycles.lane, cycles.slot_of], tuple(names))
     totals["soc_initial"] = soc0
-    return Solution(summary=_summary(params, totals, cycles.n_steps), trajectory=None,
-                    mask=cycles.step < cycles.n_steps[c])
+    return Solution(summary=_summary(params, totals, cycles.n_steps), trajectory=None, mask=valid)
 
 
 def _run(params, controller, cycles, trajectory, initial_soc, per_cycle=False, precompute=True):
