@@ -3,6 +3,10 @@
 The public API is re-exported here from private modules.
 """
 
+from ._runtime import configure_xla_cpu as _configure_xla_cpu
+
+_configure_xla_cpu()  # before any JAX computation starts the CPU backend (hevjax._runtime)
+
 from ._calibrate import (
     GradientCalibration,
     calibrate_ecms_gradient,
@@ -155,3 +159,7 @@ from ._limits import memory_limit_gb
 from ._validation import engine_fit_report
 
 __version__ = "0.1.0"
+
+from ._runtime import freeze_imported_objects as _freeze_imported_objects
+
+_freeze_imported_objects()  # last: the objects of the import, out of the collector's reach (hevjax._runtime)

@@ -15,16 +15,25 @@ holding classes from outside hevjax (their source is not in the key), callables,
 (a call under an outer transformation), arrays on several devices, or outputs that are not
 arrays, ``None``, tuples, lists, dicts and hevjax modules. The entries are pickles, trusted
 like the compiled executables beside them: keep the cache folder private.
+
+Each kept program is also compiled once per process ahead of time (threads that call it at
+once, such as the parts of a packed batch, wait for that one compilation), and its XLA
+executable is kept beside it (``jax.experimental.serialize_executable``), keyed in addition by
+this machine: ``XLA_FLAGS``, the device kind, the platform version and the CPU's feature flags.
+A later process then loads the executable without lowering the program again. A missing,
+damaged or foreign executable is compiled again (from JAX's compilation cache when it is there).
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import hashlib
 import importlib
 import os
 import pickle
+import threading
 
 import equinox as eqx
 import jax
@@ -33,8 +42,11 @@ import numpy as np
 from ._io import write_atomic_bytes
 
 TRACE_FORMAT = "hevjax-trace/1"
+EXECUTABLE_FORMAT = "hevjax-executable/1"
 _state = {"folder": None}
-_memory: dict = {}  # key -> the jitted call of a loaded program (this process)
+_memory: "collections.OrderedDict" = collections.OrderedDict()  # key -> (compiled call, output skeleton)
+MEMORY_PROGRAMS = 16  # compiled programs kept in this process (each holds memory mappings), least recent dropped
+_locks: dict = {}  # key -> the lock held while the program is loaded or traced and compiled
 _SIMPLE = (int, float, bool, str, type(None), np.dtype)
 
 
@@ -50,6 +62,11 @@ def set_trace_folder(folder: "str | None") -> None:
 
 def trace_folder() -> "str | None":
     return _state["folder"]
+
+
+def clear_memory() -> None:
+    """Forget the programs compiled in this process (as ``jax.clear_caches`` does for jit's)."""
+    _memory.clear()
 
 
 @functools.lru_cache(maxsize=1)
@@ -194,25 +211,90 @@ def cached_program(fn):
                                    jax.default_backend(), name, signature)).encode()).hexdigest()[:32]
         entry = _memory.get(key)
         if entry is None:
-            path = os.path.join(folder, f"{key}.pkl")
-            loaded = _load(path) if os.path.exists(path) else None
-            if loaded is None:
-                try:
-                    loaded = _trace(fn, args, kwargs, arrays)
-                except _Uncacheable:
-                    return jitted(*args, **kwargs)
-                try:
-                    write_atomic_bytes(path, pickle.dumps((TRACE_FORMAT, *loaded)))
-                except OSError:
-                    pass  # not kept: the next process traces again
-            exported, skeleton = loaded
-            entry = (jax.jit(exported.call), skeleton)
-            _memory[key] = entry
+            with _locks.setdefault(key, threading.Lock()):  # one load per process, other threads wait
+                entry = _memory.get(key)
+                if entry is None:
+                    try:
+                        entry = _memory[key] = _prepare(fn, args, kwargs, arrays, folder, key)
+                    except _Uncacheable:
+                        return jitted(*args, **kwargs)
+                    while len(_memory) > MEMORY_PROGRAMS:
+                        _memory.popitem(last=False)
+        else:
+            try:
+                _memory.move_to_end(key)
+            except KeyError:  # dropped by another thread meanwhile: this call still has its entry
+                pass
         run, skeleton = entry
         return _decode(skeleton, run(*arrays))
 
     call.plain = jitted
     return call
+
+
+def _prepare(fn, args, kwargs, arrays, folder, key):
+    """``(compiled call, output skeleton)`` for ``key``: the executable loaded, else the program
+    loaded or traced, then compiled (and both kept in ``folder``)."""
+    path = os.path.join(folder, f"{key}.pkl")
+    loaded = _load(path) if os.path.exists(path) else None
+    if loaded is None:
+        loaded = _trace(fn, args, kwargs, arrays)
+        try:
+            write_atomic_bytes(path, pickle.dumps((TRACE_FORMAT, *loaded)))
+        except OSError:
+            pass  # not kept: the next process traces again
+    exported, skeleton = loaded
+    exe_path = os.path.join(folder, f"{key}-{_machine_key()}.exe")
+    compiled = _load_executable(exe_path) if os.path.exists(exe_path) else None
+    if compiled is None:
+        compiled = _compile(exported, arrays)
+        _keep_executable(exe_path, compiled)
+    return compiled, skeleton
+
+
+def _compile(exported, arrays):
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=_weak(x)) for a, x in zip(exported.in_avals, arrays)]
+    return jax.jit(exported.call).lower(*specs).compile()
+
+
+@functools.lru_cache(maxsize=1)
+def _machine_key() -> str:
+    """What an executable compiled here depends on beyond the program: XLA_FLAGS, the device,
+    the platform version and the CPU's feature flags."""
+    device = jax.devices()[0]
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((line for line in fh if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        import platform
+
+        cpu = platform.processor() + platform.machine()
+    parts = (EXECUTABLE_FORMAT, os.environ.get("XLA_FLAGS", ""), device.platform, device.device_kind,
+             getattr(device.client, "platform_version", ""), len(jax.devices()), cpu)
+    return hashlib.sha256(repr(parts).encode()).hexdigest()[:16]
+
+
+def _keep_executable(path, compiled) -> None:
+    try:
+        from jax.experimental import serialize_executable
+
+        payload = serialize_executable.serialize(compiled)
+        write_atomic_bytes(path, pickle.dumps((EXECUTABLE_FORMAT, *payload)))
+    except Exception:  # noqa: BLE001 -- not kept (an unserialisable executable, a full disk): compiled again
+        pass
+
+
+def _load_executable(path):
+    try:
+        from jax.experimental import serialize_executable
+
+        with open(path, "rb") as fh:
+            fmt, data, in_tree, out_tree = pickle.load(fh)
+        if fmt != EXECUTABLE_FORMAT:
+            return None
+        return serialize_executable.deserialize_and_load(data, in_tree, out_tree)
+    except Exception:  # noqa: BLE001 -- a damaged or foreign executable is compiled again
+        return None
 
 
 def _trace(fn, args, kwargs, arrays):

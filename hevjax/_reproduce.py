@@ -110,6 +110,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
     from ._derived import cached_ecms_factor
     from ._optimal import ECMS, match_psi
     from ._params import load_vehicle
+    from ._programs import clear_memory
     from ._sdp import SDP, sdp_grid, sdp_solve
     from ._simulate import simulate, simulate_per_cycle, stack_controllers
     from ._study import _sweep_summaries, build_strategy, calibrate_ecms, run_strategy
@@ -123,6 +124,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
         # release them between phases, not inside one (the maps of a batch share their program)
         if new_phase:
             jax.clear_caches()
+            clear_memory()
         if progress is not None:
             progress(f"[{time.perf_counter() - t_start:6.0f} s] {msg}")
 

@@ -2,7 +2,9 @@
 jitted program, read back instead of traced, keys that change with what the program
 depends on, and the plain path for whatever the key cannot pin down."""
 
+import collections
 import os
+import threading
 
 import equinox as eqx
 import jax
@@ -18,7 +20,7 @@ from hevjax._simulate import _simulate_initial_soc
 @pytest.fixture
 def folder(tmp_path, monkeypatch):
     monkeypatch.setattr(_programs, "_state", {"folder": str(tmp_path)})
-    monkeypatch.setattr(_programs, "_memory", {})
+    monkeypatch.setattr(_programs, "_memory", collections.OrderedDict())
     return tmp_path
 
 
@@ -111,3 +113,68 @@ def test_enable_compilation_cache_sets_the_trace_folder(tmp_path, monkeypatch, t
 def test_source_hash_covers_the_package():
     h = _programs.source_hash()
     assert len(h) == 64 and h == _programs.source_hash()
+
+
+def test_executable_is_kept_and_loaded_instead_of_compiled(params, short_batch, folder, monkeypatch):
+    program = _programs.cached_program(_simulate_initial_soc.__wrapped__)
+    heuristic = hevjax.Heuristic.from_config()
+    socs = np.array([0.5, 0.45])
+    first = program(params, heuristic, short_batch, socs)
+    (exe,) = folder.glob("*.exe")
+    assert exe.name.startswith(next(folder.glob("*.pkl")).stem)
+    _forget()
+    monkeypatch.setattr(_programs, "_compile", lambda *a: pytest.fail("compiled again instead of loaded"))
+    _same(first, program(params, heuristic, short_batch, socs))
+
+
+def test_damaged_executable_is_compiled_again(folder):
+    g = _programs.cached_program(lambda d, x: {"y": d["w"] * x})
+    out = g({"w": jnp.asarray(2.0)}, jnp.arange(3.0))
+    (exe,) = folder.glob("*.exe")
+    exe.write_bytes(b"garbage")
+    _forget()
+    _same(out, g({"w": jnp.asarray(2.0)}, jnp.arange(3.0)))
+    assert exe.stat().st_size > 100
+
+
+def test_executable_key_follows_xla_flags(monkeypatch):
+    _programs._machine_key.cache_clear()
+    try:
+        a = _programs._machine_key()
+        monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_fast_math=false")
+        _programs._machine_key.cache_clear()
+        assert _programs._machine_key() != a
+    finally:
+        monkeypatch.undo()
+        _programs._machine_key.cache_clear()
+
+
+def test_threads_calling_at_once_prepare_the_program_once(folder, monkeypatch):
+    prepared = []
+    real = _programs._prepare
+    monkeypatch.setattr(_programs, "_prepare", lambda *a: prepared.append(1) or real(*a))
+    g = _programs.cached_program(lambda d, x: {"y": d["w"] * x + 1.0})
+    results = [None, None]
+    barrier = threading.Barrier(2)
+
+    def call(i):
+        barrier.wait()
+        results[i] = g({"w": jnp.asarray(3.0)}, jnp.arange(4.0))
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(prepared) == 1
+    _same(results[0], results[1])
+
+
+def test_memory_keeps_the_most_recent_programs(folder, monkeypatch):
+    monkeypatch.setattr(_programs, "MEMORY_PROGRAMS", 2)
+    g = _programs.cached_program(lambda x: x * 2.0)
+    for n in (1, 2, 3):
+        g(jnp.arange(float(n)))
+    assert len(_programs._memory) == 2
+    _programs.clear_memory()
+    assert not _programs._memory
