@@ -334,7 +334,7 @@ def _reproduce(args) -> int:
 
     check_writable(args.out, "--out", folder=True)
     _check_outputs(args, cache=True)
-    log(f"hevjax reproduce: the study on random100 -> {args.out} (about 17 minutes on 2 cores)")
+    log(f"hevjax reproduce: the study on random100 -> {args.out} (about 9 minutes on 2 cores)")
     out = reproduce(args.out, progress=log)
     if args.json:
         write_json(args.json, out)

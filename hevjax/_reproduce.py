@@ -7,6 +7,11 @@ psi = 0.0005) and psi per cycle (matched to SDP's event count); with a 20 s mini
 dwell time, beta and psi re-chosen for the lowest fuel and k_p re-checked against
 the SOC constraints. Writes ``table_*.json`` (a ``rows`` list) and ``table_*.md`` for
 Tables 3.1, 3.2 and 4.1-4.6, the figures as PNGs, and ``calibration.json``.
+
+Phases that do not depend on each other run two at a time in threads (the baselines and
+ECMS's k_p x psi grid beside SDP's sweeps; ECMS's psi matching and dwell sweeps beside SDP's;
+the eight runs of Tables 4.3-4.6 and the figures' trajectories), so that one compiles while the
+other computes; every result is that of the phases run one after the other (the same bytes).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -112,6 +118,8 @@ def reproduce(out_dir, *, progress=print) -> dict:
     from ._params import load_vehicle
     from ._programs import clear_memory
     from ._sdp import SDP, sdp_grid, sdp_solve
+    from ._control import Thermal
+    from ._cycles import batch_cycles
     from ._simulate import simulate, simulate_per_cycle, stack_controllers
     from ._study import _sweep_summaries, build_strategy, calibrate_ecms, run_strategy
 
@@ -120,13 +128,25 @@ def reproduce(out_dir, *, progress=print) -> dict:
     fig_dir = os.path.join(out_dir, "figures")
 
     def log(msg, new_phase=True):
-        # compiled programs pile up over the phases (hundreds of executables, each memory-mapped):
-        # release them between phases, not inside one (the maps of a batch share their program)
-        if new_phase:
-            jax.clear_caches()
-            clear_memory()
         if progress is not None:
             progress(f"[{time.perf_counter() - t_start:6.0f} s] {msg}")
+
+    def release():
+        # compiled programs pile up over the phases (hundreds of executables, each memory-mapped):
+        # release them between phases, where no job runs (the maps of a batch share their program)
+        jax.clear_caches()
+        clear_memory()
+
+    # independent phases run in two threads, so that one compiles while the other computes (2 cores);
+    # each phase's results are those of running it alone
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="hevjax-reproduce")
+
+    def result(job):
+        try:
+            return job.result()
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)  # the other jobs are not waited for
+            raise
 
     params = load_vehicle()
     cycles = load_random100()
@@ -137,12 +157,43 @@ def reproduce(out_dir, *, progress=print) -> dict:
     n_t = spec.sdp.torques
 
     # --- baselines ------------------------------------------------------------------------------
-    log("pure thermal and PMP ...")
-    res = {}
-    for name in ("thermal", "pmp"):
-        ctrl, per_cycle, info = build_strategy(name, params, cycles)
-        res[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
-    thermal = res["thermal"]
+    def baselines():
+        log("pure thermal and PMP ...")
+        out = {}
+        for name in ("thermal", "pmp"):
+            ctrl, per_cycle, info = build_strategy(name, params, cycles)
+            out[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
+        return out
+
+    # --- ECMS calibration (3.2.2): what needs nothing from SDP ---------------------------------
+    def ecms_calibration():
+        log("ECMS: k_p x psi grid ...")
+        s0 = cached_ecms_factor(params)[0]
+        psis = sorted(set(BETAS) | {ECMS_PSI_CAL})
+        ecms_grid = calibrate_ecms(params, cycles, ECMS_KPS, psis, s0=s0)
+        table = {(r["kp"], r["psi_kg_per_event"]): r for r in ecms_grid}
+        ok = [k for k in ECMS_KPS
+              if table[(k, ECMS_PSI_CAL)]["soc_window_ok"] and table[(k, ECMS_PSI_CAL)]["final_soc_ok"]]
+        if not ok:
+            fine = calibrate_ecms(params, cycles, ECMS_KPS_FINE, (ECMS_PSI_CAL,), s0=s0)
+            ok = [r["kp"] for r in fine if r["soc_window_ok"] and r["final_soc_ok"]]
+        kp = min(ok) if ok else max(ECMS_KPS_FINE)
+        log(f"ECMS: s0 = {s0:.4f}, k_p = {kp:g}; psi matched to 2 events/min for each k_p (Fig. 3.14) ...")
+        if kp not in ECMS_KPS:
+            for r in calibrate_ecms(params, cycles, (kp,), psis, s0=s0):
+                table[(kp, r["psi_kg_per_event"])] = r
+        matched_kp = []
+        for k in ECMS_KPS:  # Figure 3.14: psi matched per cycle to 2 events/min
+            tgt = np.round(2.0 * np.array([c.duration for c in cycles]) / 60.0)
+            mk = match_psi(params, cycles, tgt, s0=s0, kp=k, grid_points=8, iterations=10)
+            ck = ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), k), psi=jnp.asarray(mk["psi"]))
+            rk = run_strategy(params, ck, cycles, name="ecms", per_cycle=True)
+            matched_kp.append(dict(kp=k, fuel=rk["fuel_l_per_100km_corrected"], final_soc=rk["final_soc_mean"],
+                                   matched=int(mk["matched"].sum()), reachable=int(mk["reachable"].sum())))
+        return s0, psis, table, kp, matched_kp
+
+    baseline_job = pool.submit(baselines)
+    ecms_job = pool.submit(ecms_calibration)
 
     # --- SDP calibration (3.2.1) ---------------------------------------------------------------
     maps = {}
@@ -165,7 +216,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
                  for (a, b), m in zip(pairs, ms)]
         return _sweep_summaries(params, cycles, ctrls, infos, "sdp", (-0.05, 0.05), 1200, None)
 
-    log("SDP: alpha sweep ...")
+    log("SDP: alpha sweep ...")  # here, beside the two jobs above
     alpha_rows = sdp_runs([(a, SDP_ALPHA_BETA) for a in SDP_ALPHAS], label="alpha sweep")
     ok = [r["alpha"] for r in alpha_rows if r["soc_window_ok"] and r["final_soc_ok"]]
     alpha = min(ok) if ok else max(SDP_ALPHAS)
@@ -176,34 +227,56 @@ def reproduce(out_dir, *, progress=print) -> dict:
     sdp_free, sdp_cal = beta_rows[BETAS.index(0.0)], beta_rows[BETAS.index(beta)]
     log(f"SDP: beta = {beta:g}")
 
-    # --- ECMS calibration (3.2.2) --------------------------------------------------------------
-    log("ECMS: k_p x psi grid ...")
-    s0 = cached_ecms_factor(params)[0]
-    psis = sorted(set(BETAS) | {ECMS_PSI_CAL})
-    ecms_grid = calibrate_ecms(params, cycles, ECMS_KPS, psis, s0=s0)
-    table = {(r["kp"], r["psi_kg_per_event"]): r for r in ecms_grid}
-    ok = [k for k in ECMS_KPS if table[(k, ECMS_PSI_CAL)]["soc_window_ok"] and table[(k, ECMS_PSI_CAL)]["final_soc_ok"]]
-    if not ok:
-        fine = calibrate_ecms(params, cycles, ECMS_KPS_FINE, (ECMS_PSI_CAL,), s0=s0)
-        ok = [r["kp"] for r in fine if r["soc_window_ok"] and r["final_soc_ok"]]
-    kp = min(ok) if ok else max(ECMS_KPS_FINE)
-    log(f"ECMS: s0 = {s0:.4f}, k_p = {kp:g}; psi matched to SDP's events per cycle ...")
-    if kp not in ECMS_KPS:
-        for r in calibrate_ecms(params, cycles, (kp,), psis, s0=s0):
-            table[(kp, r["psi_kg_per_event"])] = r
-    target = np.array([sdp_cal["per_cycle"][c.name]["engine_events"] for c in cycles], float)
-    m = match_psi(params, cycles, target, s0=s0, kp=kp)
-    ecms_ctrl = ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), kp), psi=jnp.asarray(m["psi"]))
-    ecms_cal = run_strategy(params, ecms_ctrl, cycles, name="ecms", per_cycle=True)
+    res = result(baseline_job)
+    thermal = res["thermal"]
+    s0, psis, table, kp, matched_kp = result(ecms_job)
+    release()
+
+    # --- ECMS after SDP: psi matched to SDP's events per cycle (3.2.2), then the minimum dwell time
+    # (4.1.3-4.1.4), in a job beside SDP's dwell sweeps ----------------------------------------
+    base_rules = dataclasses.replace(spec.driveability, minimum_dwell=False, noise=False, high_speed=False,
+                                     deceleration=False)
+    rules20 = dataclasses.replace(base_rules, minimum_dwell=True, minimum_dwell_s=20.0)
+
+    def ecms_runs(k, psis_, rules):
+        ctrls = stack_controllers([with_driveability(ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(k), psi=jnp.asarray(q)),
+                                                     rules) for q in psis_])
+        return _sweep_summaries(params, cycles, ctrls, [dict(kp=k, psi=q) for q in psis_], "ecms", (-0.05, 0.05),
+                                1200, None)
+
+    def ecms_after_sdp():
+        log(f"ECMS: k_p = {kp:g}; psi matched to SDP's events per cycle ...")
+        target = np.array([sdp_cal["per_cycle"][c.name]["engine_events"] for c in cycles], float)
+        m = match_psi(params, cycles, target, s0=s0, kp=kp)
+        ecms_ctrl = ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), kp), psi=jnp.asarray(m["psi"]))
+        ecms_cal = run_strategy(params, ecms_ctrl, cycles, name="ecms", per_cycle=True)
+        log("minimum dwell time: ECMS (k_p re-checked against the SOC constraints) ...")
+        kp_dwell = None
+        for k in sorted({kp, *ECMS_KPS_FINE, 20.0, 30.0}):
+            if k < kp:
+                continue
+            rows = ecms_runs(k, (1e-3,), rules20)
+            if rows[0]["soc_window_ok"] and rows[0]["final_soc_ok"]:
+                kp_dwell = k
+                break
+        kp_dwell = kp if kp_dwell is None else kp_dwell
+        ecms_by_dwell = {0.0: ecms_runs(kp_dwell, DWELL_BETAS, base_rules)}
+        for d in DWELL_TIMES:
+            ecms_by_dwell[d] = ecms_runs(kp_dwell, DWELL_BETAS, dataclasses.replace(rules20, minimum_dwell_s=d))
+        return m, ecms_cal, kp_dwell, ecms_by_dwell
+
+    ecms_dwell_job = pool.submit(ecms_after_sdp)
+    log("minimum dwell time: SDP ...")
+    sdp_by_dwell = {0.0: sdp_runs([(alpha, b) for b in DWELL_BETAS], label="dwell betas")}
+    for d in DWELL_TIMES:
+        rules = dataclasses.replace(base_rules, minimum_dwell=True, minimum_dwell_s=d)
+        sdp_by_dwell[d] = sdp_runs([(alpha, b) for b in DWELL_BETAS], rules)
+    m, ecms_cal, kp_dwell, ecms_by_dwell = result(ecms_dwell_job)
+    release()
     ecms_free = table[(kp, 0.0)]
-    matched_kp = []
-    for k in ECMS_KPS:  # Figure 3.14: psi matched per cycle to 2 events/min
-        tgt = np.round(2.0 * np.array([c.duration for c in cycles]) / 60.0)
-        mk = match_psi(params, cycles, tgt, s0=s0, kp=k, grid_points=8, iterations=10)
-        ck = ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), k), psi=jnp.asarray(mk["psi"]))
-        rk = run_strategy(params, ck, cycles, name="ecms", per_cycle=True)
-        matched_kp.append(dict(kp=k, fuel=rk["fuel_l_per_100km_corrected"], final_soc=rk["final_soc_mean"],
-                               matched=int(mk["matched"].sum()), reachable=int(mk["reachable"].sum())))
+    dwell_fuel = {"sdp": {d: [r["fuel_l_per_100km_corrected"] for r in rows] for d, rows in sdp_by_dwell.items()},
+                  "ecms": {d: [r["fuel_l_per_100km_corrected"] for r in rows] for d, rows in ecms_by_dwell.items()}}
+
     log("tables 3.1, 3.2, 4.1, 4.2 ...")
 
     tables = {}
@@ -245,40 +318,6 @@ def reproduce(out_dir, *, progress=print) -> dict:
     tables["4_1"] = ("Table 4.1: dwell times, SDP", t41, dwell_cols)
     tables["4_2"] = ("Table 4.2: dwell times, ECMS", t42, dwell_cols)
 
-    # --- minimum dwell time (4.1.3-4.1.4) ------------------------------------------------------
-    base_rules = dataclasses.replace(spec.driveability, minimum_dwell=False, noise=False, high_speed=False,
-                                     deceleration=False)
-    dwell_fuel = {"sdp": {}, "ecms": {}}
-    log("minimum dwell time: SDP ...")
-    sdp_by_dwell = {0.0: sdp_runs([(alpha, b) for b in DWELL_BETAS], label="dwell betas")}
-    for d in DWELL_TIMES:
-        rules = dataclasses.replace(base_rules, minimum_dwell=True, minimum_dwell_s=d)
-        sdp_by_dwell[d] = sdp_runs([(alpha, b) for b in DWELL_BETAS], rules)
-    for d, rows in sdp_by_dwell.items():
-        dwell_fuel["sdp"][d] = [r["fuel_l_per_100km_corrected"] for r in rows]
-    log("minimum dwell time: ECMS (k_p re-checked against the SOC constraints) ...")
-
-    def ecms_runs(k, psis_, rules):
-        ctrls = stack_controllers([with_driveability(ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(k), psi=jnp.asarray(q)),
-                                                     rules) for q in psis_])
-        return _sweep_summaries(params, cycles, ctrls, [dict(kp=k, psi=q) for q in psis_], "ecms", (-0.05, 0.05),
-                                1200, None)
-
-    rules20 = dataclasses.replace(base_rules, minimum_dwell=True, minimum_dwell_s=20.0)
-    kp_dwell = None
-    for k in sorted({kp, *ECMS_KPS_FINE, 20.0, 30.0}):
-        if k < kp:
-            continue
-        rows = ecms_runs(k, (1e-3,), rules20)
-        if rows[0]["soc_window_ok"] and rows[0]["final_soc_ok"]:
-            kp_dwell = k
-            break
-    kp_dwell = kp if kp_dwell is None else kp_dwell
-    ecms_by_dwell = {0.0: ecms_runs(kp_dwell, DWELL_BETAS, base_rules)}
-    for d in DWELL_TIMES:
-        ecms_by_dwell[d] = ecms_runs(kp_dwell, DWELL_BETAS, dataclasses.replace(rules20, minimum_dwell_s=d))
-    for d, rows in ecms_by_dwell.items():
-        dwell_fuel["ecms"][d] = [r["fuel_l_per_100km_corrected"] for r in rows]
     beta_dwell = DWELL_BETAS[int(np.argmin(dwell_fuel["sdp"][20.0]))]
     psi_dwell = DWELL_BETAS[int(np.argmin(dwell_fuel["ecms"][20.0]))]
     log(f"with 20 s dwell: SDP beta = {beta_dwell:g}; ECMS k_p = {kp_dwell:g}, psi = {psi_dwell:g}")
@@ -288,12 +327,36 @@ def reproduce(out_dir, *, progress=print) -> dict:
              ("4_4", "+ noise rules", dict(minimum_dwell=True, noise=True)),
              ("4_5", "+ high-speed rule", dict(minimum_dwell=True, noise=True, high_speed=True)),
              ("4_6", "+ deceleration rule", dict(minimum_dwell=True, noise=True, high_speed=True, deceleration=True))]
+    # eight independent runs (SDP and ECMS under each set of rules) and the figures' trajectories,
+    # two at a time
+    log("tables 4.3-4.6 (" + "; ".join(title for _, title, _ in steps) + ") and the figures' trajectories ...")
+    rule_jobs = {}
+    for key, title, switches in steps:
+        rules = dataclasses.replace(base_rules, minimum_dwell_s=20.0, **switches)
+        rule_jobs[key] = (pool.submit(lambda r=rules: sdp_runs([(alpha, beta_dwell)], r)[0]),
+                          pool.submit(lambda r=rules: ecms_runs(kp_dwell, (psi_dwell,), r)[0]))
+    one = [cycles[int(np.argmax([c.duration for c in cycles]))]]
+    batch = batch_cycles(one)
+    sdp_map = maps[(alpha, beta)]
+    one_jobs = {}
+    for name, ctrl, per in (("PMP", build_strategy("pmp", params, one)[0], True), ("SDP", SDP(map=sdp_map), False),
+                            ("ECMS", ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(kp),
+                                          psi=jnp.asarray(float(np.median(m["psi"])))), False),
+                            ("thermal", Thermal(), False)):
+        one_jobs[name] = pool.submit(lambda c=ctrl, p=per: (simulate_per_cycle if p else simulate)(
+            params, c, batch, trajectory=True).trajectory)
+    all_batch = batch_cycles(cycles)
+    rules_d = dataclasses.replace(base_rules, minimum_dwell=True, minimum_dwell_s=20.0)
+    rules_n = dataclasses.replace(rules_d, noise=True)
+    noise_jobs = []
+    for label, base in (("SDP", SDP(map=maps[(alpha, beta_dwell)] if (alpha, beta_dwell) in maps else sdp_map)),
+                        ("ECMS", ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(kp_dwell), psi=jnp.asarray(psi_dwell)))):
+        for rules in (rules_d, rules_n):
+            noise_jobs.append((label, rules, pool.submit(
+                lambda c=with_driveability(base, rules): simulate(params, c, all_batch, trajectory=True).trajectory)))
     rule_results = {}
     for key, title, switches in steps:
-        log(f"table {key.replace('_', '.')}: {title} ...")
-        rules = dataclasses.replace(base_rules, minimum_dwell_s=20.0, **switches)
-        r_sdp = sdp_runs([(alpha, beta_dwell)], rules)[0]
-        r_ecms = ecms_runs(kp_dwell, (psi_dwell,), rules)[0]
+        r_sdp, r_ecms = (result(job) for job in rule_jobs[key])
         rule_results[key] = (r_sdp, r_ecms)
         rows = [_row("pure thermal", res["thermal"], thermal), _row("PMP", res["pmp"], thermal),
                 _row("SDP", r_sdp, thermal), _row("ECMS", r_ecms, thermal)]
@@ -347,19 +410,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
     three(psi_rows, "psi", "psi, kg per event", "ECMS, k_p = 1 (Fig. 3.16)", "fig_3_16.png", logx=True)
 
     # engine operating points and torque traces on one cycle (Figs. 3.18, 3.20, 4.15)
-    one = [cycles[int(np.argmax([c.duration for c in cycles]))]]
-    from ._cycles import batch_cycles
-    from ._control import Thermal
-
-    batch = batch_cycles(one)
-    sdp_map = maps[(alpha, beta)]
-    trajs = {}
-    for name, ctrl, per in (("PMP", build_strategy("pmp", params, one)[0], True), ("SDP", SDP(map=sdp_map), False),
-                            ("ECMS", ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(kp),
-                                          psi=jnp.asarray(float(np.median(m["psi"])))), False),
-                            ("thermal", Thermal(), False)):
-        sol = (simulate_per_cycle if per else simulate)(params, ctrl, batch, trajectory=True)
-        trajs[name] = sol.trajectory
+    trajs = {name: result(job) for name, job in one_jobs.items()}
     rpm = 60 / (2 * np.pi)
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.6), sharey=True)
     for a, name in zip(ax, ("PMP", "SDP", "ECMS")):
@@ -458,28 +509,25 @@ def reproduce(out_dir, *, progress=print) -> dict:
     plt.close(fig)
 
     # engine points against vehicle speed with and without the noise rules (Figs. 4.17-4.20), all cycles
-    all_batch = batch_cycles(cycles)
-    rules_d = dataclasses.replace(base_rules, minimum_dwell=True, minimum_dwell_s=20.0)
-    rules_n = dataclasses.replace(rules_d, noise=True)
     number = 17
-    for label, base in (("SDP", SDP(map=maps[(alpha, beta_dwell)] if (alpha, beta_dwell) in maps else sdp_map)),
-                        ("ECMS", ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(kp_dwell), psi=jnp.asarray(psi_dwell)))):
-        for rules in (rules_d, rules_n):
-            t = simulate(params, with_driveability(base, rules), all_batch, trajectory=True).trajectory
-            mask = np.asarray(jnp.arange(all_batch.speed.shape[1] - 1)[None, :] < all_batch.n_steps[:, None])
-            on = np.asarray(t.engine_on) & mask & (np.asarray(t.engine_torque) > 0)
-            v = np.asarray(all_batch.speed)[:, :-1] * 3.6
-            fig, ax = plt.subplots(figsize=(6, 3.6))
-            ax.scatter(v[on], np.asarray(t.engine_torque)[on], s=1, alpha=0.3)
-            ax.axvline(20, color="k", lw=0.8)
-            ax.axvline(50, color="k", lw=0.8, ls="--")
-            ax.set(xlabel="vehicle speed, km/h", ylabel="engine torque, N m",
-                   title=f"{label}, {'noise rules' if rules.noise else 'no noise rules'} (Fig. 4.{number})")
-            ax.grid(alpha=0.3)
-            fig.tight_layout()
-            save_figure(fig, os.path.join(fig_dir, f"fig_4_{number}.png"))
-            plt.close(fig)
-            number += 1
+    for label, rules, job in noise_jobs:
+        t = result(job)
+        mask = np.asarray(jnp.arange(all_batch.speed.shape[1] - 1)[None, :] < all_batch.n_steps[:, None])
+        on = np.asarray(t.engine_on) & mask & (np.asarray(t.engine_torque) > 0)
+        v = np.asarray(all_batch.speed)[:, :-1] * 3.6
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        ax.scatter(v[on], np.asarray(t.engine_torque)[on], s=1, alpha=0.3)
+        ax.axvline(20, color="k", lw=0.8)
+        ax.axvline(50, color="k", lw=0.8, ls="--")
+        ax.set(xlabel="vehicle speed, km/h", ylabel="engine torque, N m",
+               title=f"{label}, {'noise rules' if rules.noise else 'no noise rules'} (Fig. 4.{number})")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        save_figure(fig, os.path.join(fig_dir, f"fig_4_{number}.png"))
+        plt.close(fig)
+        number += 1
+    pool.shutdown()
+    release()
     log(f"done: tables and figures in {out_dir}")
     return dict(tables={k: v[1] for k, v in tables.items()}, calibration=calibration,
                 wall_s=time.perf_counter() - t_start)
