@@ -20,8 +20,8 @@ What runs
   ``configs/strategies.yaml`` values (k_p 3, psi 0, 41 torques) and ``s0 = 2.9731``, the value
   ``hevjax.default_ecms_factor(params)`` returns (docs/ecms.md; ``--s0 auto`` recomputes it, ~12 s,
   untimed). float64, as the ``hevjax`` command runs. One cycle: ``hevjax.simulate`` on
-  ``batch_cycles([udds])``; the mix: one ``hevjax.simulate_cycles`` call (length buckets of 600
-  steps, as ``hevjax compare``), and for reference one padded ``simulate`` on ``batch_cycles(mix)``.
+  ``batch_cycles([udds])``; the mix: one ``hevjax.simulate_cycles`` call (cycles packed in lanes,
+  as ``hevjax compare``), and for reference one padded ``simulate`` on ``batch_cycles(mix)``.
   Each timed call ends with the per-cycle fuel on the host (``block_until_ready`` + NumPy).
 
 Jobs
@@ -37,7 +37,8 @@ Jobs
    column is the in-process compilation.
 
 The tools alternate inside each repeat (FASTSim, heuristic, ECMS, ...); each figure is the best of
-``--repeat`` runs. Throughput is real cycle steps (trace samples - 1, one pass, padding and
+``--repeat`` runs (``--repeat-one``, default 50, for the one-UDDS job: a call takes a few ms, and the
+best of 5 such calls on a shared machine is mostly noise), with the median beside it. Throughput is real cycle steps (trace samples - 1, one pass, padding and
 SOC-balance passes not counted) per second; ratios are hevjax's throughput over FASTSim's (> 1:
 hevjax faster). ``RUST_BACKTRACE`` is removed from the environment (it slows FASTSim ~9x).
 Without ``fastsim`` installed (``pip install '.[bench]'``) the script says so and exits 0.
@@ -283,6 +284,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=5, help="timed rounds per warm job (best reported)")
     ap.add_argument("--fresh-repeat", type=int, default=2, help="warm-cache fresh processes per tool (best)")
+    ap.add_argument("--repeat-one", type=int, default=50,
+                    help="timed rounds of the one-UDDS job (a few ms per call: more rounds than --repeat)")
     ap.add_argument("--s0", default=str(S0_DOC), help="ECMS s0, or 'auto' (hevjax.default_ecms_factor)")
     ap.add_argument("--fastsim-history", action="store_true", help="FASTSim records every step (save_interval 1)")
     ap.add_argument("--no-fresh", action="store_true", help="skip the fresh-process job")
@@ -327,14 +330,15 @@ def main():
                    fastsim_balance_soc=True, fastsim_trace_miss_opts="AllowChecked", hevjax_dtype="float64", ecms_s0=s0,
                    ecms=dict(kp=float(ctrls["ecms"].kp), psi=float(ctrls["ecms"].psi),
                              n_torques=ctrls["ecms"].n_torques),
-                   mix={k: names.count(k) for k in MIX_KINDS}, repeat=args.repeat))
+                   mix={k: names.count(k) for k in MIX_KINDS}, repeat=args.repeat, repeat_one=args.repeat_one))
     print(f"machine   {result['machine']['platform']}, {os.cpu_count()} cores, {jax.default_backend()}, "
           f"load average {load_start[0]:.2f} (shared machine: figures are noisy)")
     print(f"versions  hevjax {hevjax.__version__}, jax {jax.__version__}, fastsim {fastsim.__version__}, "
           f"python {platform.python_version()}")
     print(f"setup     FASTSim {PRIUS} (SOC-balanced, save_interval {result['setup']['fastsim_save_interval']}); "
           f"hevjax float64, ECMS s0 {s0:.4f} kp {float(ctrls['ecms'].kp)} psi {float(ctrls['ecms'].psi)} "
-          f"{ctrls['ecms'].n_torques} torques; mix {result['setup']['mix']}; best of {args.repeat}")
+          f"{ctrls['ecms'].n_torques} torques; mix {result['setup']['mix']}; best of {args.repeat} "
+          f"({args.repeat_one} for one UDDS)")
 
     # 1. one UDDS, warm
     udds_batch = hevjax.batch_cycles([udds])
@@ -343,7 +347,7 @@ def main():
         "hevjax_heuristic": lambda: hevjax_batch(params, ctrls["heuristic"], udds_batch),
         "hevjax_ecms": lambda: hevjax_batch(params, ctrls["ecms"], udds_batch),
         "fastsim_single_pass": lambda: fastsim_run(fs_single, [fs_kinds["udds"]]),
-    }, args.repeat)
+    }, args.repeat_one)
     report_job("one UDDS, warm", res, udds.n_steps)
     result["udds_warm"] = dict(cycle_steps=udds.n_steps, **res)
 
