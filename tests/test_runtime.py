@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -27,13 +28,24 @@ def test_small_loop_option_is_added_once(flags, expected):
     assert _runtime.xla_flags_with_small_loops(flags) == expected
 
 
-def test_configure_leaves_xla_flags_alone_when_switched_off_or_too_late(monkeypatch):
-    monkeypatch.setenv("XLA_FLAGS", "--a=b")
+def test_configure_sets_the_gate_unless_switched_off_or_too_late(monkeypatch):
+    # no computation here: XLA_FLAGS is only set and read back (the backend's start is patched)
+    flags = "--xla_cpu_enable_fast_math=false"
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    monkeypatch.setattr(_runtime, "backend_started", lambda: False)
     monkeypatch.setenv("HEVJAX_XLA_TUNING", "0")
-    assert not _runtime.configure_xla_cpu() and os.environ["XLA_FLAGS"] == "--a=b"
+    assert not _runtime.configure_xla_cpu() and os.environ["XLA_FLAGS"] == flags
     monkeypatch.delenv("HEVJAX_XLA_TUNING")
-    assert _runtime.backend_started()  # this test session has computed: XLA_FLAGS is read already
-    assert not _runtime.configure_xla_cpu() and os.environ["XLA_FLAGS"] == "--a=b"
+    monkeypatch.setattr(_runtime, "backend_started", lambda: True)  # JAX has computed: too late
+    assert not _runtime.configure_xla_cpu() and os.environ["XLA_FLAGS"] == flags
+    monkeypatch.setattr(_runtime, "backend_started", lambda: False)
+    assert _runtime.configure_xla_cpu() and os.environ["XLA_FLAGS"] == _runtime.xla_flags_with_small_loops(flags)
+    assert not _runtime.configure_xla_cpu()  # once
+
+
+def test_backend_started_sees_a_computation():
+    jax.numpy.zeros(1).block_until_ready()
+    assert _runtime.backend_started()
 
 
 _CHILD = """
