@@ -34,6 +34,7 @@ import importlib
 import os
 import pickle
 import threading
+import zlib
 
 import equinox as eqx
 import jax
@@ -42,7 +43,7 @@ import numpy as np
 from ._io import write_atomic_bytes
 
 TRACE_FORMAT = "hevjax-trace/1"
-EXECUTABLE_FORMAT = "hevjax-executable/1"
+EXECUTABLE_FORMAT = "hevjax-executable/2"
 _state = {"folder": None}
 _memory: "collections.OrderedDict" = collections.OrderedDict()  # key -> (compiled call, output skeleton)
 MEMORY_PROGRAMS = 16  # compiled programs kept in this process (each holds memory mappings), least recent dropped
@@ -279,7 +280,8 @@ def _keep_executable(path, compiled) -> None:
         from jax.experimental import serialize_executable
 
         payload = serialize_executable.serialize(compiled)
-        write_atomic_bytes(path, pickle.dumps((EXECUTABLE_FORMAT, *payload)))
+        # zlib at level 1: about a fifth of the size, a few ms to read back
+        write_atomic_bytes(path, zlib.compress(pickle.dumps((EXECUTABLE_FORMAT, *payload)), 1))
     except Exception:  # noqa: BLE001 -- not kept (an unserialisable executable, a full disk): compiled again
         pass
 
@@ -289,7 +291,7 @@ def _load_executable(path):
         from jax.experimental import serialize_executable
 
         with open(path, "rb") as fh:
-            fmt, data, in_tree, out_tree = pickle.load(fh)
+            fmt, data, in_tree, out_tree = pickle.loads(zlib.decompress(fh.read()))
         if fmt != EXECUTABLE_FORMAT:
             return None
         return serialize_executable.deserialize_and_load(data, in_tree, out_tree)
