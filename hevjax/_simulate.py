@@ -201,7 +201,10 @@ def _scan_lane(params, controller, demand, valid, soc0, trajectory, precompute, 
         if packed is None:
             return (state_next, cstate_next, acc), out
         rec = _record(acc, state_next, ctrl.rule_counts(cstate_next), names)
-        records = records.at[slot].set(jnp.where(last & ok, rec, records[slot]))
+        # a select, not a scatter (a vmapped ``.at[slot].set``): XLA:CPU emits a loop without scatters
+        # as one function (hevjax._runtime)
+        write = (jnp.arange(records.shape[0]) == slot) & last & ok
+        records = jnp.where(write[:, None], rec[None, :], records)
         return (state_next, cstate_next, acc, records), out
 
     k_all = jnp.arange(n, dtype=jnp.int32)
