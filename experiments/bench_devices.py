@@ -12,7 +12,7 @@ Parts (``--only``, comma-separated; default ``compare,sdp``):
   the run (``lower().compile()``), grid cells x iterations per second; and one whole
   ``hevjax.sdp_solve`` call (stage tables, compilation and solve).
 * ``ecms-sweep``: a small ECMS calibration sweep (``calibrate_ecms``, ``--kp`` x ``--psi``),
-  first call and best of ``--repeat``; with several devices it is sharded over them (hevjax._sharding).
+  first call and best of ``--repeat``; with several devices it is sharded over them (see hevjax.simulate).
 
 Every timing uses ``jax.block_until_ready`` (or host arrays). ``--devices N`` limits the
 sharding to the first N devices (``1``: none). The figures go to ``--out`` (JSON, written
@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax._io import write_json  # noqa: E402
+from hevjax import write_json  # noqa: E402
 
 PARTS = ("compare", "sdp", "ecms-sweep")
 ONLINE_AND_PMP = ("thermal", "heuristic", "ecms", "sdp", "pmp")
@@ -65,9 +65,9 @@ def machine() -> dict:
 
 
 def bench_compare(params, cycles, strategies, strategy_config, devices, repeat=3) -> dict:
-    from hevjax._simulate import simulate_cycles, simulate_initial_soc
-    from hevjax._study import SOC_CORRECTION_OFFSETS, build_strategy, summarize_runs
-    from hevjax._simulate import to_numpy
+    from hevjax import simulate_cycles, simulate_initial_soc
+    from hevjax import SOC_CORRECTION_OFFSETS, build_strategy, summarize_runs
+    from hevjax import to_numpy
 
     steps = sum(c.n_steps for c in cycles)
     x0 = float(params.soc_initial)
@@ -102,7 +102,7 @@ def bench_compare(params, cycles, strategies, strategy_config, devices, repeat=3
 def bench_sdp(params) -> dict:
     import equinox as eqx
 
-    from hevjax._sdp import SDP_GMRES_CYCLES, SDP_GMRES_RESTART
+    from hevjax import SDP_GMRES_CYCLES, SDP_GMRES_RESTART
 
     model = hevjax.reference_driver_model()
     grid = hevjax.sdp_grid(params)
@@ -139,7 +139,7 @@ def bench_sdp(params) -> dict:
 
 
 def bench_ecms_sweep(params, cycles, kps, psis, s0, devices, repeat=3) -> dict:
-    from hevjax._study import calibrate_ecms
+    from hevjax import calibrate_ecms
 
     steps = sum(c.n_steps for c in cycles)
     times = []

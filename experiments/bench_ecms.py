@@ -14,10 +14,8 @@ jax.config.update("jax_enable_x64", True)
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax._study import calibrate_ecms  # noqa: E402
-
-KPS = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0)
-PSIS = (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
+from hevjax import calibrate_ecms  # noqa: E402
+from hevjax.study import BETAS as PSIS, ECMS_KPS as KPS  # noqa: E402
 
 
 def main():

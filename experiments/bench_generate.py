@@ -46,7 +46,7 @@ def main():
     for k, v in result.items():
         print(f"{k:20s} {v:.4g}" if isinstance(v, float) else f"{k:20s} {v}")
     if args.json:
-        hevjax._io.write_json(args.json, result)
+        hevjax.write_json(args.json, result)
 
 
 if __name__ == "__main__":

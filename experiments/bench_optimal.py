@@ -45,15 +45,15 @@ def _pmp_fuel(params, cycles, costate):
 def _profile(params, cycle):
     """Timing splits of the generic DP on WLTC (seconds after compilation, best of 3)."""
     from hevjax import dp
-    from hevjax._optimal import _dp_model, dp_controls
-    from hevjax._powertrain import cycle_demand
+    from hevjax import vehicle_dp_model, dp_controls
+    from hevjax import cycle_demand
 
     demand = cycle_demand(params, jnp.asarray(cycle.speed), jnp.asarray(cycle.slope))
     b = params.battery
     grid = dp.UniformGrid(b.soc_min, b.soc_max, 401)
     controls = dp_controls(41)
     target = (jnp.array([0.499]), jnp.array([0.501]))
-    hev = _dp_model(params, 41)
+    hev = vehicle_dp_model(params, 41)
     rng = np.random.default_rng(0)
     exo = jnp.asarray(rng.normal(size=demand.speed.shape[0]))
 
@@ -144,7 +144,7 @@ def main():
               f"{run:.3f} s after compilation ({'met' if run <= 0.3 else 'NOT met'}: <= 0.3 s)"
               + ("" if run <= 0.3 else "; where the time goes: --profile, docs/performance.md"))
     if args.json:
-        hevjax._io.write_json(args.json, out)
+        hevjax.write_json(args.json, out)
 
 
 if __name__ == "__main__":

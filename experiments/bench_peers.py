@@ -142,7 +142,7 @@ def hevjax_setup(s0=S0_DOC):
     import jax.numpy as jnp
 
     import hevjax
-    from hevjax._config import load_strategy_config
+    from hevjax import load_strategy_config
 
     params = hevjax.load_vehicle()
     e = load_strategy_config().ecms
@@ -424,8 +424,8 @@ def main():
     result["machine"]["loadavg_end"] = os.getloadavg()
     print(f"\nload average at the end {result['machine']['loadavg_end'][0]:.2f}")
     if args.json:
-        if hasattr(hevjax, "_io") and hasattr(hevjax._io, "write_json"):
-            hevjax._io.write_json(args.json, result)
+        if hasattr(hevjax, "write_json"):  # older revisions (bench_previous) had it private
+            hevjax.write_json(args.json, result)
         else:
             with open(args.json, "w") as fh:
                 json.dump(result, fh, indent=2)

@@ -3,7 +3,7 @@
 Prints: the stage tables (powertrain step evaluations/s), one Bellman backup over the
 whole grid (grid cells x controls per second), one policy evaluation product, and
 policy iteration for alpha = 10, beta = 0.0005 by both policy-evaluation methods
-(``hevjax._sdp.sdp_policy_iteration``): the default ``"krylov"`` and the baseline
+(``hevjax.sdp_policy_iteration``): the default ``"krylov"`` and the baseline
 ``"jax-gmres"`` (the solver before issue 17), each compiled apart and then run
 ``--repeat`` times, interleaved, in this process (the figures of one run share its
 machine load); each figure is printed beside its baseline with the ratio.
@@ -13,7 +13,7 @@ states and on the states visited on random100, and the on-line fuel of the SDP c
 on random100. Visited states: every simulated step's state ``(x_k, v_k, a_k, e_k)`` of
 the baseline map's controller; "nearest" is the grid cell nearest to it (``e_k`` exact),
 "read" the 8 ``(x, v, a)`` neighbours that the controller interpolates between, weighted
-by their multilinear weights (as :func:`hevjax._sdp_mlp.visit_weights`).
+by their multilinear weights (as :func:`hevjax.visit_weights`).
 
 ``--no-random100`` skips the comparison on random100 (about 1 minute). ``--json PATH``
 writes every figure. Machine: what ``platform`` reports.
@@ -34,7 +34,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
-from hevjax._sdp import _map_from_solution, sdp_policy_iteration, stage_tables  # noqa: E402
+from hevjax import sdp_map_from_solution, sdp_policy_iteration, sdp_stage_tables as stage_tables  # noqa: E402
 
 NEW, BASE = "krylov", "jax-gmres"
 
@@ -49,8 +49,8 @@ def timed(f, *a, repeat=1):
 def visits(params, sdp_map, cycles, bucket_steps=1200):
     """``(nearest, read)`` visit counts of grid shape (see the module docstring) and the summary
     arrays ``fuel`` (kg) and ``distance`` (m) per cycle, from one simulation of the map's controller."""
-    from hevjax._powertrain import cycle_demand
-    from hevjax._simulate import length_buckets, simulate
+    from hevjax import cycle_demand
+    from hevjax import length_buckets, simulate
 
     g = sdp_map.grid
     axes = [np.asarray(g.soc), np.asarray(g.speed), np.asarray(g.acceleration)]
@@ -149,7 +149,7 @@ def main(argv=None):
 
     if not args.no_random100:
         cycles = hevjax.load_random100()
-        maps = {m: _map_from_solution(params, model, grid, tables, sols[m], 10.0, 5e-4, n_torques) for m in sols}
+        maps = {m: sdp_map_from_solution(params, model, grid, tables, sols[m], 10.0, 5e-4, n_torques) for m in sols}
         t = time.perf_counter()
         nearest, read, fb, dist = visits(params, maps[BASE], cycles)
         _, _, fn, _ = visits(params, maps[NEW], cycles)

@@ -147,7 +147,7 @@ def main():
             ratio = new / old if unit == "/s" else old / new  # > 1: the new path is better
             print(f"{name + ' ' + what:52s} {new:10.4g} {old:10.4g} {ratio:7.2f}")
     if args.json:
-        hevjax._io.write_json(args.json, result)
+        hevjax.write_json(args.json, result)
 
 
 if __name__ == "__main__":

@@ -25,21 +25,16 @@ jax.config.update("jax_enable_x64", True)
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax._io import save_figure, write_json  # noqa: E402
+from hevjax import save_figure, write_json  # noqa: E402
 
-KPS = (0.3, 1, 2, 3, 4, 5)
-PSIS = (0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
+from hevjax.study import BETAS as PSIS, ECMS_KPS as KPS, meets_soc_constraints  # noqa: E402
 
 
 def heuristic_part(params, cycles, s0, log) -> dict:
     """The rule-based strategy: the shipped thresholds against the gradient-calibrated ones (exact)."""
-    from hevjax._simulate import stack_controllers
-    from hevjax._study import SOC_CORRECTION_OFFSETS, _sweep_summaries
-
     start = hevjax.Heuristic.from_config()
     t0 = time.perf_counter()
-    base = _sweep_summaries(params, cycles, stack_controllers([start]), [{}], "heuristic", SOC_CORRECTION_OFFSETS,
-                            1200, None)[0]
+    base = hevjax.sweep(params, cycles, [start], name="heuristic", bucket_steps=1200)[0]
     base_s = time.perf_counter() - t0
     g = hevjax.calibrate_heuristic_gradient(params, cycles, start=start, s0_reference=s0,
                                             progress=lambda m: log("  " + m))
@@ -93,7 +88,7 @@ def main() -> int:
     t0 = time.perf_counter()
     grid = hevjax.calibrate_ecms(params, cycles, KPS, PSIS, s0=s0)
     grid_s = time.perf_counter() - t0
-    ok = [r for r in grid if r["soc_window_ok"] and r["final_soc_ok"]]
+    ok = [r for r in grid if meets_soc_constraints(r)]
     best = min(ok, key=lambda r: r["fuel_l_per_100km_corrected"])
     log(f"grid: {len(grid)} settings in {grid_s:.1f} s; best meeting the constraints k_p {best['kp']}, psi "
         f"{best['psi_kg_per_event']}: {best['fuel_l_per_100km_corrected']:.4f} l/100km corrected")

@@ -17,7 +17,7 @@ What it does (see ``docs/cycles.md`` for the results):
 3. Figures ``figures/cycles_*.png``: speed, acceleration and stop-duration
    distributions, duration vs distance, three example cycles (one per kind) and
    the fitted transition P(a_{k+1} | v = 40 km/h, a_k) (thesis Figs 1.11-1.14).
-4. The fitted driver model (``hevjax._markov.describe``).
+4. The fitted driver model (``hevjax.describe_driver_model``).
 5. The time of ``hevjax.generate_random100()``, called twice (the first call
    includes the fit of the driver model and the compilation); acceptance: the
    second under 10 s. Both calls must give the shipped set bit for bit.
@@ -48,7 +48,6 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax import _generate, _markov  # noqa: E402  (describe, RANDOM100_MIX: no public accessor)
 
 KS_ACCELERATION_MAX = 0.05
 KS_SPEED_MAX = 0.10
@@ -62,8 +61,8 @@ MARKOV_SPEED_KMH = 40.0
 
 # ---------------------------------------------------------------- atomic writes
 
-save_figure = hevjax._io.save_figure
-save_json = hevjax._io.write_json
+save_figure = hevjax.save_figure
+save_json = hevjax.write_json
 
 
 # ---------------------------------------------------------------- statistics
@@ -381,7 +380,7 @@ def main(argv=None) -> int:
 
     # 4. driver model
     model = hevjax.reference_driver_model()
-    summary = _markov.describe(model)
+    summary = hevjax.describe_driver_model(model)
 
     # 3. figures
     figures = os.path.join(args.out, "figures")
@@ -394,7 +393,7 @@ def main(argv=None) -> int:
     markov40 = plot_markov(model, os.path.join(figures, "cycles_markov_40kmh.png"))
 
     # ---- stdout
-    print(f"random100 ({len(r100)} cycles, seed {_generate.RANDOM100_SEED}, mix {_generate.RANDOM100_MIX}) "
+    print(f"random100 ({len(r100)} cycles, seed {hevjax.RANDOM100_SEED}, mix {hevjax.RANDOM100_MIX}) "
           f"vs the reference database ({len(ref)} shipped cycles)\n", file=out)
     print("KS distance of the pooled samples (hevjax.compare_to_reference)", file=out)
     md_table(["quantity", "KS distance", "limit", "verdict"],
@@ -439,7 +438,7 @@ def main(argv=None) -> int:
                f"{s['stop_duration_median_s']:.0f}", f"{s['stop_duration_p90_s']:.1f}",
                f"{s['stop_duration_max_s']:.0f}"] for n, s in stats.items()], out)
 
-    print("\nDriver model fitted on the reference database (hevjax._markov.describe(hevjax.reference_driver_model()))",
+    print("\nDriver model fitted on the reference database (hevjax.describe_driver_model(hevjax.reference_driver_model()))",
           file=out)
     md_table(["quantity", "value"],
              [["speed nodes", f"{summary['speed_nodes']} (0..150 km/h, 5 km/h)"],
@@ -484,7 +483,7 @@ def main(argv=None) -> int:
             statistics=stats, stop_duration_runs="interior: initial and final standstill runs excluded",
             driver_model=summary, markov_40kmh=markov40,
             plausibility=dataclasses.asdict(criteria),
-            mix=_generate.RANDOM100_MIX, seed=_generate.RANDOM100_SEED,
+            mix=hevjax.RANDOM100_MIX, seed=hevjax.RANDOM100_SEED,
             generation_s=dict(first_with_compilation=timing[0], after_compilation=timing[1], rounds=rounds[-1],
                               limit=GENERATION_MAX_S, regenerated_bit_for_bit=regenerated_ok,
                               backend=jax.default_backend(), cpu_count=os.cpu_count()),

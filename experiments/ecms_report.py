@@ -28,11 +28,8 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax._study import calibrate_ecms  # noqa: E402
-
-KPS = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0)
-KPS_FINE = (5.5, 6.0, 7.0, 8.0, 10.0)
-PSIS = (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
+from hevjax import calibrate_ecms  # noqa: E402
+from hevjax.study import BETAS as PSIS, ECMS_KPS as KPS, ECMS_KPS_FINE as KPS_FINE, smallest_meeting_soc  # noqa: E402
 
 
 def main():
@@ -60,8 +57,7 @@ def main():
               f"{r['final_soc_ok']} |")
     kp_min = {}
     for q in (5e-4, 2.5e-4):
-        ok = [k for k in KPS if table[(k, q)]["soc_window_ok"] and table[(k, q)]["final_soc_ok"]]
-        kp_min[q] = min(ok) if ok else None
+        kp_min[q] = smallest_meeting_soc([table[(k, q)] for k in KPS], "kp", None)
         print(f"\nsmallest k_p meeting the SOC constraints (no cycle at a SOC bound, every final SOC >= 0.40) "
               f"with psi = {q:g}: {kp_min[q]}")
     fine = calibrate_ecms(params, cycles, KPS_FINE, (5e-4,), s0=s0)
@@ -73,8 +69,7 @@ def main():
               f"{r['engine_events_per_min']:.2f} | {r['final_soc_min']:.3f} | {r['soc_max']:.3f} | "
               f"{r['soc_window_ok']} | {r['final_soc_ok']} |")
     if kp_min[5e-4] is None:
-        ok = [r["kp"] for r in fine if r["soc_window_ok"] and r["final_soc_ok"]]
-        kp_min["5e-4 (finer grid)"] = min(ok) if ok else None
+        kp_min["5e-4 (finer grid)"] = smallest_meeting_soc(fine, "kp", None)
         print(f"\nsmallest k_p with psi = 0.0005 on the finer grid {KPS_FINE}: {kp_min['5e-4 (finer grid)']}")
     print()
 
@@ -120,7 +115,7 @@ def main():
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    hevjax._io.save_figure(fig, os.path.join(fig_dir, "ecms_kp.png"))
+    hevjax.save_figure(fig, os.path.join(fig_dir, "ecms_kp.png"))
 
     fig, ax = plt.subplots(1, 2, figsize=(8.5, 3.4))
     ax[0].plot(KPS, [r["fuel_l_per_100km"] for r in matched], "o-")
@@ -131,7 +126,7 @@ def main():
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    hevjax._io.save_figure(fig, os.path.join(fig_dir, "ecms_kp_matched.png"))
+    hevjax.save_figure(fig, os.path.join(fig_dir, "ecms_kp_matched.png"))
 
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
     rows = [table[(1.0, q)] for q in PSIS]
@@ -145,10 +140,10 @@ def main():
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    hevjax._io.save_figure(fig, os.path.join(fig_dir, "ecms_psi.png"))
+    hevjax.save_figure(fig, os.path.join(fig_dir, "ecms_psi.png"))
     print(f"\nfigures written to {fig_dir}: ecms_kp.png, ecms_kp_matched.png, ecms_psi.png")
     if args.json:
-        hevjax._io.write_json(args.json, dict(s0=s0, sweep_s=sweep_s, kp_min={str(k): v for k, v in kp_min.items()},
+        hevjax.write_json(args.json, dict(s0=s0, sweep_s=sweep_s, kp_min={str(k): v for k, v in kp_min.items()},
                                               grid=[{k: v for k, v in r.items() if k != "per_cycle"} for r in grid],
                                               matched=matched))
 

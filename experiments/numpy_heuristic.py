@@ -1,6 +1,6 @@
 """A plain NumPy, per-step loop of the heuristic strategy and the powertrain model.
 
-An independent transcription of ``hevjax._powertrain.step`` and
+An independent transcription of ``hevjax.step`` and
 ``hevjax.Heuristic`` (NumPy arrays over the control candidates of one step,
 Python loops over cycles and steps), used as the baseline of
 ``experiments/bench_simulate.py`` and as a cross-check in the tests.

@@ -1,6 +1,6 @@
 """The compact SDP policy (thesis 5.3): an MLP fitted to the default SDP map, against the map.
 
-Fits the default policy (:class:`hevjax._sdp_mlp.PolicyTraining`) to the default map
+Fits the default policy (:class:`hevjax.PolicyTraining`) to the default map
 (alpha = 10, beta = 0.0005; solved and cached on first use), then simulates the map
 controller (SDP) and the MLP controller (SDP-MLP) on random100 (the test set; the
 training weights come from cycles generated with another seed) and prints and writes
@@ -29,10 +29,9 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax import _sdp_mlp as mlp  # noqa: E402
-from hevjax._io import write_json  # noqa: E402
-from hevjax._sdp import SDP, cached_sdp_map  # noqa: E402
-from hevjax._study import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
+from hevjax import write_json  # noqa: E402
+from hevjax import SDP, cached_sdp_map  # noqa: E402
+from hevjax import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
 
 KEYS = ("fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
         "final_soc_min", "soc_min", "soc_max", "wall_s")
@@ -59,7 +58,7 @@ def main(argv=None):
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
 
     params = hevjax.load_vehicle()
-    training = mlp.PolicyTraining()
+    training = hevjax.PolicyTraining()
     changes = {}
     if args.hidden:
         changes["hidden"] = tuple(int(h) for h in args.hidden.split(","))
@@ -76,24 +75,24 @@ def main(argv=None):
 
     t1 = time.perf_counter()
     if args.cached:
-        policy, path, was_cached = mlp.cached_sdp_policy(params, training=training, progress=log)
-        info = mlp.read_policy_info(path)
+        policy, path, was_cached = hevjax.cached_sdp_policy(params, training=training, progress=log)
+        info = hevjax.read_policy_info(path)
         weights_s = None
     else:
-        cyc = mlp.training_cycles(training.visit_cycles, training.visit_seed)
-        weights = mlp.visit_weights(params, m, cyc)
+        cyc = hevjax.sdp_policy_training_cycles(training.visit_cycles, training.visit_seed)
+        weights = hevjax.visit_weights(params, m, cyc)
         weights_s = time.perf_counter() - t1
         log(f"visited-state weights: {len(cyc)} cycles (seed {training.visit_seed}), {weights_s:.1f} s")
         fields = {k: v for k, v in dataclasses.asdict(training).items() if k not in ("visit_cycles", "visit_seed")}
-        policy, info = mlp.fit_sdp_policy(m, params, weights=weights,
+        policy, info = hevjax.fit_sdp_policy(m, params, weights=weights,
                                           progress=lambda s, loss: log(f"  step {s}: loss {loss:.4f}"), **fields)
         was_cached, path = False, None
-    sizes = mlp.size_report(policy, m)
+    sizes = hevjax.size_report(policy, m)
     log(f"fit: {info['train_s']:.1f} s; agreement {info['agreement']}")
 
     cycles = hevjax.load_cycles(args.cycles)
     res = {}
-    for name, ctrl in (("sdp", SDP(map=m)), ("sdp-mlp", mlp.SDPMLP(policy=policy))):
+    for name, ctrl in (("sdp", SDP(map=m)), ("sdp-mlp", hevjax.SDPMLP(policy=policy))):
         log(f"simulating {name} on {args.cycles} ({len(cycles)} cycles)")
         res[name] = _figures(run_strategy(params, ctrl, cycles, name=name), params)
     a, b = res["sdp"], res["sdp-mlp"]

@@ -26,14 +26,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax._reproduce import sweep_panels  # noqa: E402
-from hevjax._study import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
+from hevjax import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
+from hevjax.study import BETAS, EVENT_LIMIT, smallest_meeting_soc, smallest_within_events, sweep_panels  # noqa: E402
+from hevjax.study import SDP_ALPHA_BETA as ALPHA_BETA, SDP_ALPHAS as ALPHAS  # noqa: E402
 
-ALPHAS = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0)
-ALPHA_BETA = 0.001
-BETAS = (0.0, 5e-5, 1e-4, 2.5e-4, 5e-4, 7.5e-4, 1e-3)
-BETA_ALPHA = 10.0
-EVENT_LIMIT = 2.0
+BETA_ALPHA = 10.0  # this report's alpha for the beta sweep (reproduce takes the calibrated one)
 
 
 def main():
@@ -83,16 +80,14 @@ def main():
     print(f"\nalpha sweep, beta = {ALPHA_BETA:g}:\n\n{head}")
     for r in alpha_rows:
         print(line(r))
-    ok = [r["alpha"] for r in alpha_rows if r["soc_window_ok"] and r["final_soc_ok"]]
-    alpha_min = min(ok) if ok else None
+    alpha_min = smallest_meeting_soc(alpha_rows, "alpha", None)
     print(f"\nsmallest alpha meeting the SOC constraints: {alpha_min}")
     print(f"SOC inside [0.30, 0.70] on every cycle for every alpha > 0 tried: "
           f"{all(r['soc_min'] >= lo and r['soc_max'] <= hi for r in alpha_rows)}")
     print(f"\nbeta sweep, alpha = {BETA_ALPHA:g}:\n\n{head}")
     for r in beta_rows:
         print(line(r))
-    ok = [r["beta"] for r in beta_rows if r["engine_events_per_min"] <= EVENT_LIMIT]
-    beta_min = min(ok) if ok else None
+    beta_min = smallest_within_events(beta_rows, "beta", EVENT_LIMIT)
     print(f"\nsmallest beta meeting {EVENT_LIMIT:g} events/min: {beta_min}")
     events = [r["engine_events_per_min"] for r in beta_rows]
     print(f"events/min non-increasing in beta: {all(b <= a + 1e-9 for a, b in zip(events, events[1:]))}")
@@ -115,10 +110,10 @@ def main():
            title="SDP: fuel against engine events (thesis Fig. 3.9)")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    hevjax._io.save_figure(fig, os.path.join(fig_dir, "sdp_events_fuel.png"))
+    hevjax.save_figure(fig, os.path.join(fig_dir, "sdp_events_fuel.png"))
     print(f"\nfigures written to {fig_dir}: sdp_alpha.png, sdp_beta.png, sdp_events_fuel.png")
     if args.json:
-        hevjax._io.write_json(args.json, dict(alpha_sweep=alpha_rows, beta_sweep=beta_rows, alpha_min=alpha_min,
+        hevjax.write_json(args.json, dict(alpha_sweep=alpha_rows, beta_sweep=beta_rows, alpha_min=alpha_min,
                                               beta_min=beta_min, alpha_solve_s=alpha_info["solve_s"],
                                               beta_solve_s=beta_info["solve_s"], build_s=beta_info["build_s"]))
 

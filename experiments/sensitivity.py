@@ -30,8 +30,7 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax import _config  # noqa: E402
-from hevjax._study import add_gains, run_strategy  # noqa: E402
+from hevjax import add_gains, run_strategy  # noqa: E402
 
 STUDY_THERMAL_WLTC = 7.406
 CYCLES = ("wltc_class3b", "artemis_urban")
@@ -43,7 +42,7 @@ NIMH7 = dict(map="battery_advisor_ess_nimh7_panasonic_prismatic_6p5ah_rc", modul
 def shipped() -> dict:
     import yaml
 
-    with open(_config.default_config_path(), encoding="utf-8") as fh:
+    with open(hevjax.default_config_path(), encoding="utf-8") as fh:
         return yaml.safe_load(fh)
 
 
@@ -108,8 +107,8 @@ def battery_figures(raw: dict) -> dict:
     """Pack resistance, matched-load power and discharge efficiency at 10 kW over SOC 0.3-0.7."""
     import jax.numpy as jnp
 
-    from hevjax._interp import interp1d
-    from hevjax._powertrain import battery_current, open_circuit_voltage
+    from hevjax import interp1d
+    from hevjax import battery_current, open_circuit_voltage
 
     b = hevjax.load_vehicle(raw).battery
     socs = np.linspace(0.3, 0.7, 41)
@@ -197,7 +196,7 @@ def main(argv=None) -> int:
         dev = 100 * (a["thermal_wltc"] / STUDY_THERMAL_WLTC - 1)
         print(f"\nthermal WLTC anchor: {a['thermal_wltc']:.3f} l/100 km vs study {STUDY_THERMAL_WLTC}: {dev:+.2f} %")
     if args.json:
-        hevjax._io.write_json(args.json, dict(rows=rows, motors=motors, batteries=packs))
+        hevjax.write_json(args.json, dict(rows=rows, motors=motors, batteries=packs))
     return 0
 
 

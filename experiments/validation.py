@@ -42,7 +42,6 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
-from hevjax import _data  # noqa: E402  (raw EPA test points: no public accessor yet)
 
 STUDY_WLTC_L_PER_100KM = 7.406
 TOLERANCE_PCT = 5.0
@@ -54,8 +53,8 @@ BSFC_RANGE = (230.0, 450.0)  # g/kWh, colour scale of the BSFC map
 
 # ---------------------------------------------------------------- atomic writes
 
-save_figure = hevjax._io.save_figure
-save_json = hevjax._io.write_json
+save_figure = hevjax.save_figure
+save_json = hevjax.write_json
 
 
 # ---------------------------------------------------------------- 1. pure thermal per cycle
@@ -111,7 +110,7 @@ def run_thermal(params, cycles):
 
 def scaled_test_points():
     spec = hevjax.load_config()
-    raw = _data.read_engine_testpoints(spec.engine.map_path)
+    raw = hevjax.read_engine_testpoints(spec.engine.map_path)
     return np.asarray(raw["speed_rpm"]), np.asarray(raw["torque_nm"]) * spec.engine.torque_scale
 
 

@@ -41,7 +41,9 @@ from ._optimal import (
     PMP,
     Replay,
     default_ecms_factor,
+    dp_controls,
     dp_solve_cycles,
+    vehicle_dp_model,
     equivalence_factor,
     match_psi,
     pmp_solve,
@@ -64,6 +66,8 @@ from ._cycles import (
     shipped_cycles,
 )
 from ._generate import (
+    RANDOM100_MIX,
+    RANDOM100_SEED,
     Plausibility,
     classify,
     compare_to_reference,
@@ -77,6 +81,7 @@ from ._generate import (
     write_cycle_set,
 )
 from ._markov import DriverModel, fit_driver_model, load_driver_model, save_driver_model
+from ._markov import describe as describe_driver_model
 from ._policy_iteration import (
     AbstractMDP,
     PIResult,
@@ -88,17 +93,21 @@ from ._policy_iteration import (
 )
 from ._sdp import (
     SDP,
+    SDP_GMRES_CYCLES,
+    SDP_GMRES_RESTART,
     HybridSDP,
     SDPGrid,
     SDPMap,
     build_sdp,
     cached_sdp_map,
     load_sdp_map,
-    model_gear,
     save_sdp_map,
     sdp_grid,
+    sdp_map_from_solution,
+    sdp_policy_iteration,
     sdp_solve,
 )
+from ._sdp import stage_tables as sdp_stage_tables
 from ._params import Battery, Chassis, Engine, Motor, Transmission, VehicleParams, load_vehicle, params_from_spec
 from ._powertrain import (
     Control,
@@ -115,8 +124,12 @@ from ._powertrain import (
     engine_candidates,
     engine_fuel_rate,
     engine_max_torque,
+    engine_speed,
     engine_torque_for_demand,
     evaluate_candidates,
+    gear_ratio,
+    grid_demand,
+    model_gear,
     motor_electric_power,
     motor_torque_limits,
     open_circuit_voltage,
@@ -130,6 +143,7 @@ from ._simulate import (
     Solution,
     Summary,
     fuel_l_per_100km,
+    length_buckets,
     map_buckets,
     simulate,
     simulate_cycles,
@@ -148,12 +162,28 @@ from ._sdp_mlp import (
     fit_sdp_policy,
     load_sdp_policy,
     policy_nbytes,
+    read_policy_info,
     save_sdp_policy,
     size_report,
     visit_weights,
 )
+from ._sdp_mlp import training_cycles as sdp_policy_training_cycles
 from ._sharding import device_mesh, resolve_devices
-from ._study import calibrate_ecms, calibrate_sdp, run_strategy
+from ._study import (
+    DEFAULT_COMPARE,
+    SOC_BOUND_MARGIN,
+    SOC_CORRECTION_OFFSETS,
+    add_gains,
+    build_strategy,
+    calibrate_ecms,
+    calibrate_sdp,
+    run_strategy,
+    summarize_runs,
+    sweep,
+)
+from ._interp import interp1d, interp2d
+from ._io import save_figure, write_atomic, write_json
+from ._data import read_engine_testpoints
 from . import _io
 from ._limits import memory_limit_gb
 from ._validation import engine_fit_report

@@ -467,8 +467,7 @@ def calibrate_heuristic_gradient(params, cycles: list, *, start=None, outer_iter
     rule-based strategy's marginal cost of charge is not PMP's, so the one-run first-order
     correction of ECMS would misprice its final SOC. Other arguments as :func:`calibrate_ecms_gradient`."""
     from ._control import Heuristic
-    from ._simulate import stack_controllers
-    from ._study import SOC_CORRECTION_OFFSETS, _sweep_summaries
+    from ._study import SOC_CORRECTION_OFFSETS, sweep
 
     _check_schedule(outer_iterations, inner_steps, temperature)
     base = Heuristic.from_config() if start is None else start
@@ -489,8 +488,8 @@ def calibrate_heuristic_gradient(params, cycles: list, *, start=None, outer_iter
 
     def judge(z):
         info = dict(describe(z))
-        return _sweep_summaries(params, cycles, stack_controllers([heuristic_from_vector(z, base)]), [info],
-                                "heuristic", SOC_CORRECTION_OFFSETS, bucket_steps, None, devices)[0]
+        return sweep(params, cycles, [heuristic_from_vector(z, base)], [info], name="heuristic",
+                     bucket_steps=bucket_steps, devices=devices)[0]
 
     return _descend(params, cycles, HeuristicRelaxation(base=base), project(z0), describe=describe, project=project,
                     judge=judge, charge_value=_charge_value(params, s0_default), outer_iterations=outer_iterations,

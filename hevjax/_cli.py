@@ -192,8 +192,10 @@ def _calibrate(args) -> int:
     log = _log(args)
     _positive(args.s0, "--s0")
     gradient = args.method == "gradient"
-    args.kp = args.kp if args.kp is not None else ("1" if gradient else "0.3,1,2,3,4,5")
-    args.psi = args.psi if args.psi is not None else ("5e-4" if gradient else "0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3")
+    from .study import BETAS, ECMS_KPS
+
+    args.kp = args.kp if args.kp is not None else ("1" if gradient else _grid_text(ECMS_KPS))
+    args.psi = args.psi if args.psi is not None else ("5e-4" if gradient else _grid_text(BETAS))
     if gradient:
         return _calibrate_gradient(args, log)
     kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
@@ -327,7 +329,7 @@ def _calibrate_sdp(args) -> int:
 
 def _reproduce(args) -> int:
     from ._io import write_json
-    from ._reproduce import reproduce
+    from .study import reproduce
 
     log = _log(args)
     from ._io import check_writable
@@ -508,152 +510,150 @@ def _sdp_solve(args) -> int:
     return 0 if int(m.result) == PIResult.CONVERGED else 1
 
 
+def _grid_text(values) -> str:
+    """A grid as the comma list the options take (``(0.3, 1.0)`` -> ``"0.3,1"``)."""
+    return ",".join(f"{v:g}" for v in values)
+
+
+def _shared_options() -> dict:
+    """The options several commands take, defined once: name -> (flags, argparse keywords)."""
+    return {
+        "cycles": (("--cycles",), dict(default=None, help="shipped cycle name, 'random100', a comma list, or CSV "
+                                                          "paths (default: {default})")),
+        "config": (("--config",), dict(default=None, help="vehicle YAML (default: the study's vehicle, "
+                                                          "configs/scenic.yaml)")),
+        "strategy_config": (("--strategy-config",), dict(default=None, help="strategy calibration YAML (default: "
+                                                                            "configs/strategies.yaml, shipped)")),
+        "json": (("--json",), dict(default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")),
+        "quiet": (("--quiet",), dict(action="store_true", help="no progress output")),
+        "map": (("--map",), dict(default=None, metavar="MAP", help="SDP map (.npz, from 'hevjax sdp solve') for the "
+                                 "sdp strategy (default: the cached map of the strategy config, solved on first use)")),
+        "resample": (("--resample",), dict(action="store_true", help="resample cycles to the vehicle's time step "
+                                                                     "(default: a mismatch is an error)")),
+        "strict": (("--strict",), dict(action="store_true", help="implausible values (mass, power, capacity, slope) "
+                                                                 "are errors, not warnings")),
+        "allow_infeasible": (("--allow-infeasible",), dict(action="store_true", help="exit 0 even when a cycle is "
+                                                           f"infeasible (default: exit {EXIT_INFEASIBLE}, flagged)")),
+        "s0": (("--s0",), dict(type=float, default=None, help="equivalence factor (default: from PMP, reference "
+                                                              "cycles)")),
+        "outer_iterations": (("--outer-iterations",), dict(type=int, default=5, help="gradient: augmented-Lagrangian "
+                                                                                     "updates")),
+        "inner_steps": (("--inner-steps",), dict(type=int, default=8, help="gradient: Adam steps per update")),
+        "learning_rate": (("--learning-rate",), dict(type=float, default=0.25, help="gradient: Adam step (scaled "
+                                                                                    "coordinates)")),
+        "model": (("--model",), dict(default=None, help="driver model .npz (default: fitted on the shipped cycles)")),
+        "out": (("--out",), dict(required=True, help="output path")),
+    }
+
+
+RUN = ("cycles", "config", "strategy_config", "json", "quiet", "map", "resample", "strict", "allow_infeasible")
+SWEEP = ("cycles", "config", "json", "quiet", "resample", "strict")
+
+
+def _commands() -> tuple:
+    """Every command: (path, help, handler, shared options (name or (name, keyword overrides)), own options)."""
+    from ._study import DEFAULT_COMPARE, strategy_names
+    from .study import BETAS, ECMS_KPS
+
+    names = strategy_names()
+    random100 = {"default": "random100"}
+    return (
+        (("simulate",), "simulate one strategy on driving cycles", _simulate,
+         (("cycles", {"format": "wltc_class3b"}), *RUN[1:]),
+         [(("--strategy",), dict(default="thermal", choices=names, help="energy-management strategy"))]),
+        (("compare",), "the study's comparison: every strategy on random100 (Table 3.1)", _compare,
+         (("cycles", {"format": "random100"}), *RUN[1:]),
+         [(("--strategies",), dict(default=None, help="comma list of " + ", ".join(names)
+                                   + f" (default: {','.join(DEFAULT_COMPARE)})"))]),
+        (("calibrate", "ecms"), "a k_p x psi grid of adaptive ECMS, one compiled sweep", _calibrate,
+         (("cycles", random100), *SWEEP[1:], "outer_iterations", "inner_steps", "learning_rate", "s0"),
+         [(("--method",), dict(default="grid", choices=("grid", "gradient"), help="grid: every k_p x psi setting; "
+                               "gradient: optax on the relaxed strategy (docs/calibration.md)")),
+          (("--kp",), dict(default=None, help="comma list of k_p (per unit SOC); with --method gradient the start "
+                           f"(default {_grid_text(ECMS_KPS)}; gradient: 1)")),
+          (("--psi",), dict(default=None, help="comma list of psi (kg per event); with --method gradient the start "
+                            f"(default {_grid_text(BETAS)}; gradient: 5e-4)"))]),
+        (("calibrate", "heuristic"), "the rule-based strategy's thresholds by gradient (optax, relaxed)",
+         _calibrate_heuristic,
+         (("cycles", random100), *SWEEP[1:], "outer_iterations", "inner_steps", "learning_rate",
+          ("strategy_config", {"help": "strategy YAML: the starting thresholds"}),
+          ("s0", {"help": "PMP-equivalent factor pricing stored charge (default: from PMP, reference cycles)"})), []),
+        (("calibrate", "sdp"), "an alpha x beta grid of SDP maps, solved and swept on the cycles", _calibrate_sdp,
+         (("cycles", random100), *SWEEP[1:], ("strategy_config", {"help": "strategy YAML (the sdp grid and torques)"})),
+         [(("--alpha",), dict(default="10", help="comma list of alpha (kg)")),
+          (("--beta",), dict(default=_grid_text(BETAS), help="comma list of beta (kg per event)"))]),
+        (("sdp", "solve"), "policy iteration on the (x, v, a, e) grid; writes the map (.npz)", _sdp_solve,
+         ("config", "strategy_config", "model", ("out", {"metavar": "MAP", "help": "output map (.npz)"}),
+          ("json", {"help": "write a summary as JSON to FILE ('-': stdout)"}), "quiet"),
+         [(("--alpha",), dict(type=float, default=None, help="terminal SOC weight, kg (default: strategy config)")),
+          (("--beta",), dict(type=float, default=None, help="engine-event cost, kg per event (default: config)")),
+          (("--soc-points",), dict(type=int, default=None, help="SOC grid points (default: config, 41)"))]),
+        (("reproduce",), "the whole study on random100: every table and figure", _reproduce,
+         (("out", {"metavar": "DIR", "help": "output folder (tables as JSON and Markdown, PNGs)"}),
+          ("json", {"help": "also write every table as one JSON"}), "quiet"), []),
+        (("cycles", "list"), "statistics of the shipped cycles", _cycles_list, ("json",),
+         [(("--all",), dict(action="store_true", help="also the 100 cycles of random100"))]),
+        (("cycles", "show"), "statistics (and a plot) of one cycle", _cycles_show, ("json", "quiet"),
+         [(("name",), dict(help="shipped cycle name, random100 member, or CSV path")),
+          (("--plot",), dict(default=None, metavar="FILE", help="write a PNG of the speed trace"))]),
+        (("cycles", "generate"), "random cycles from the driver's Markov chain", _cycles_generate,
+         ("model", ("out", {"help": "output folder: one CSV per cycle and index.csv"}),
+          ("json", {"help": "write the name -> kind map as JSON"}), "quiet"),
+         [(("--n",), dict(type=int, default=100, help="number of cycles (default 100)")),
+          (("--seed",), dict(type=int, default=0)),
+          (("--kind",), dict(default="all", choices=("all", "urban", "suburban", "mixed"),
+                             help="one kind, or 'all': the random100 mix"))]),
+        (("cycles", "model"), "fit the driver's Markov model and save it (.npz)", _cycles_model,
+         (("cycles", {"help": "reference cycles (default: every shipped cycle)"}), ("out", {"help": "output .npz"}),
+          "json", "quiet"), []),
+        (("cache", "info"), "where the cache is and what it holds", _cache_info, ("json",), []),
+        (("cache", "clear"), "delete cached compiled programs and/or derived artefacts", _cache_clear, ("json",),
+         [(("--what",), dict(default="all", choices=("all", "compiled", "artefacts"),
+                             help="compiled: JAX's compiled programs; artefacts: SDP maps, policies, ECMS factors, "
+                                  "driver models (default: all)"))]),
+    )
+
+
+GROUPS = {"calibrate": "calibration sweeps of a strategy's parameters",
+          "sdp": "stochastic dynamic programming: solve the SDP map",
+          "cycles": "driving cycles: list, show, generate, fit the driver model",
+          "cache": "the cache folder: compiled programs, SDP maps, policies, factors"}
+
+
+def _add_option(parser, shared: dict, entry) -> None:
+    name, overrides = (entry, {}) if isinstance(entry, str) else entry
+    flags, kwargs = shared[name]
+    kwargs = dict(kwargs, **{k: v for k, v in overrides.items() if k != "format"})
+    if "format" in overrides:
+        kwargs["help"] = kwargs["help"].format(default=overrides["format"])
+    elif "{default}" in kwargs.get("help", ""):
+        kwargs["help"] = kwargs["help"].format(default=kwargs.get("default"))
+    parser.add_argument(*flags, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The ``hevjax`` parser, built from :func:`_commands` and :func:`_shared_options` (the help cannot
+    drift from what the commands do: the defaults are read from the package)."""
     parser = argparse.ArgumentParser(prog="hevjax", description="Energy management of parallel hybrids, in JAX.")
     parser.add_argument("--no-compilation-cache", action="store_true",
                         help="compile without JAX's persistent compilation cache (default: on, in the hevjax cache "
                              "folder; also HEVJAX_COMPILATION_CACHE=0)")
-    sub = parser.add_subparsers(dest="command", required=True)
-    from ._study import DEFAULT_COMPARE, strategy_names
-
-    def common(p, default_cycles):
-        p.add_argument("--cycles", default=None,
-                       help=f"shipped cycle name, 'random100', a comma list, or CSV paths (default: {default_cycles})")
-        p.add_argument("--config", default=None, help="vehicle YAML (default: the study's vehicle, configs/scenic.yaml)")
-        p.add_argument("--strategy-config", default=None,
-                       help="strategy calibration YAML (default: configs/strategies.yaml, shipped)")
-        p.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
-        p.add_argument("--quiet", action="store_true", help="no progress output")
-        p.add_argument("--map", default=None, metavar="MAP",
-                       help="SDP map (.npz, from 'hevjax sdp solve') for the sdp strategy (default: the cached map "
-                            "of the strategy config, solved on first use)")
-        checks(p)
-
-    def checks(p, infeasible=True):
-        p.add_argument("--resample", action="store_true",
-                       help="resample cycles to the vehicle's time step (default: a mismatch is an error)")
-        p.add_argument("--strict", action="store_true",
-                       help="implausible values (mass, power, capacity, slope) are errors, not warnings")
-        if infeasible:
-            p.add_argument("--allow-infeasible", action="store_true",
-                           help=f"exit 0 even when a cycle is infeasible (default: exit {EXIT_INFEASIBLE}, flagged)")
-
-    sim = sub.add_parser("simulate", help="simulate one strategy on driving cycles")
-    sim.add_argument("--strategy", default="thermal", choices=strategy_names(), help="energy-management strategy")
-    common(sim, "wltc_class3b")
-    sim.set_defaults(func=_simulate)
-
-    cmp_ = sub.add_parser("compare", help="the study's comparison: every strategy on random100 (Table 3.1)")
-    cmp_.add_argument("--strategies", default=None,
-                      help="comma list of " + ", ".join(strategy_names()) + f" (default: {','.join(DEFAULT_COMPARE)})")
-    common(cmp_, "random100")
-    cmp_.set_defaults(func=_compare)
-
-    cal = sub.add_parser("calibrate", help="calibration sweeps of a strategy's parameters")
-    csub_ = cal.add_subparsers(dest="calibrate_command", required=True)
-    ce = csub_.add_parser("ecms", help="a k_p x psi grid of adaptive ECMS, one compiled sweep")
-    ce.add_argument("--method", default="grid", choices=("grid", "gradient"),
-                    help="grid: every k_p x psi setting; gradient: optax on the relaxed strategy (docs/calibration.md)")
-    ce.add_argument("--kp", default=None,
-                    help="comma list of k_p (per unit SOC); with --method gradient the start (default 0.3,1,2,3,4,5; "
-                         "gradient: 1)")
-    ce.add_argument("--psi", default=None,
-                    help="comma list of psi (kg per event); with --method gradient the start "
-                         "(default 0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3; gradient: 5e-4)")
-    ce.add_argument("--outer-iterations", type=int, default=5, help="gradient: augmented-Lagrangian updates")
-    ce.add_argument("--inner-steps", type=int, default=8, help="gradient: Adam steps per update")
-    ce.add_argument("--learning-rate", type=float, default=0.25, help="gradient: Adam step (scaled coordinates)")
-    ce.add_argument("--s0", type=float, default=None, help="equivalence factor (default: from PMP, reference cycles)")
-    ce.add_argument("--cycles", default="random100", help="cycles (default: random100)")
-    ce.add_argument("--config", default=None, help="vehicle YAML")
-    ce.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
-    ce.add_argument("--quiet", action="store_true")
-    checks(ce, infeasible=False)
-    ce.set_defaults(func=_calibrate)
-    ch = csub_.add_parser("heuristic", help="the rule-based strategy's thresholds by gradient (optax, relaxed)")
-    ch.add_argument("--cycles", default="random100", help="cycles (default: random100)")
-    ch.add_argument("--config", default=None, help="vehicle YAML")
-    ch.add_argument("--strategy-config", default=None, help="strategy YAML: the starting thresholds")
-    ch.add_argument("--s0", type=float, default=None,
-                    help="PMP-equivalent factor pricing stored charge (default: from PMP, reference cycles)")
-    ch.add_argument("--outer-iterations", type=int, default=5, help="augmented-Lagrangian updates")
-    ch.add_argument("--inner-steps", type=int, default=8, help="Adam steps per update")
-    ch.add_argument("--learning-rate", type=float, default=0.25, help="Adam step (scaled coordinates)")
-    ch.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
-    ch.add_argument("--quiet", action="store_true")
-    checks(ch, infeasible=False)
-    ch.set_defaults(func=_calibrate_heuristic)
-    cs = csub_.add_parser("sdp", help="an alpha x beta grid of SDP maps, solved and swept on the cycles")
-    cs.add_argument("--alpha", default="10", help="comma list of alpha (kg)")
-    cs.add_argument("--beta", default="0,5e-5,1e-4,2.5e-4,5e-4,7.5e-4,1e-3", help="comma list of beta (kg per event)")
-    cs.add_argument("--cycles", default="random100", help="cycles (default: random100)")
-    cs.add_argument("--config", default=None, help="vehicle YAML")
-    cs.add_argument("--strategy-config", default=None, help="strategy YAML (the sdp grid and torques)")
-    cs.add_argument("--json", default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")
-    cs.add_argument("--quiet", action="store_true")
-    checks(cs, infeasible=False)
-    cs.set_defaults(func=_calibrate_sdp)
-
-    sdp = sub.add_parser("sdp", help="stochastic dynamic programming: solve the SDP map")
-    ssub = sdp.add_subparsers(dest="sdp_command", required=True)
-    sol = ssub.add_parser("solve", help="policy iteration on the (x, v, a, e) grid; writes the map (.npz)")
-    sol.add_argument("--alpha", type=float, default=None, help="terminal SOC weight, kg (default: strategy config)")
-    sol.add_argument("--beta", type=float, default=None, help="engine-event cost, kg per event (default: config)")
-    sol.add_argument("--soc-points", type=int, default=None, help="SOC grid points (default: config, 41)")
-    sol.add_argument("--model", default=None, help="driver model .npz (default: fitted on the shipped cycles)")
-    sol.add_argument("--config", default=None, help="vehicle YAML")
-    sol.add_argument("--strategy-config", default=None, help="strategy calibration YAML")
-    sol.add_argument("--out", required=True, metavar="MAP", help="output map (.npz)")
-    sol.add_argument("--json", default=None, metavar="FILE", help="write a summary as JSON to FILE ('-': stdout)")
-    sol.add_argument("--quiet", action="store_true")
-    sol.set_defaults(func=_sdp_solve)
-
-    rep = sub.add_parser("reproduce", help="the whole study on random100: every table and figure")
-    rep.add_argument("--out", required=True, metavar="DIR", help="output folder (tables as JSON and Markdown, PNGs)")
-    rep.add_argument("--json", default=None, metavar="FILE", help="also write every table as one JSON")
-    rep.add_argument("--quiet", action="store_true")
-    rep.set_defaults(func=_reproduce)
-
-    cyc = sub.add_parser("cycles", help="driving cycles: list, show, generate, fit the driver model")
-    csub = cyc.add_subparsers(dest="cycles_command", required=True)
-    lst = csub.add_parser("list", help="statistics of the shipped cycles")
-    lst.add_argument("--all", action="store_true", help="also the 100 cycles of random100")
-    lst.add_argument("--json", default=None, metavar="FILE", help="write JSON to FILE ('-': stdout)")
-    lst.set_defaults(func=_cycles_list)
-    show = csub.add_parser("show", help="statistics (and a plot) of one cycle")
-    show.add_argument("name", help="shipped cycle name, random100 member, or CSV path")
-    show.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the speed trace")
-    show.add_argument("--json", default=None, metavar="FILE", help="write JSON to FILE ('-': stdout)")
-    show.add_argument("--quiet", action="store_true")
-    show.set_defaults(func=_cycles_show)
-    gen = csub.add_parser("generate", help="random cycles from the driver's Markov chain")
-    gen.add_argument("--n", type=int, default=100, help="number of cycles (default 100)")
-    gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--kind", default="all", choices=("all", "urban", "suburban", "mixed"),
-                     help="one kind, or 'all': the random100 mix")
-    gen.add_argument("--model", default=None, help="driver model .npz (default: fitted on the shipped cycles)")
-    gen.add_argument("--out", required=True, help="output folder: one CSV per cycle and index.csv")
-    gen.add_argument("--json", default=None, metavar="FILE", help="write the name -> kind map as JSON")
-    gen.add_argument("--quiet", action="store_true")
-    gen.set_defaults(func=_cycles_generate)
-    mod = csub.add_parser("model", help="fit the driver's Markov model and save it (.npz)")
-    mod.add_argument("--cycles", default=None, help="reference cycles (default: every shipped cycle)")
-    mod.add_argument("--out", required=True, help="output .npz")
-    mod.add_argument("--json", default=None, metavar="FILE")
-    mod.add_argument("--quiet", action="store_true")
-    mod.set_defaults(func=_cycles_model)
-
-    cache = sub.add_parser("cache", help="the cache folder: compiled programs, SDP maps, policies, factors")
-    kc = cache.add_subparsers(dest="cache_command", required=True)
-    info = kc.add_parser("info", help="where the cache is and what it holds")
-    info.add_argument("--json", default=None, metavar="FILE", help="write JSON to FILE ('-': stdout)")
-    info.set_defaults(func=_cache_info)
-    clear = kc.add_parser("clear", help="delete cached compiled programs and/or derived artefacts")
-    clear.add_argument("--what", default="all", choices=("all", "compiled", "artefacts"),
-                       help="compiled: JAX's compiled programs; artefacts: SDP maps, policies, ECMS factors, driver "
-                            "models (default: all)")
-    clear.add_argument("--json", default=None, metavar="FILE", help="write JSON to FILE ('-': stdout)")
-    clear.set_defaults(func=_cache_clear)
+    top = parser.add_subparsers(dest="command", required=True)
+    groups = {}
+    shared = _shared_options()
+    for path, help_text, handler, options, own in _commands():
+        if len(path) == 1:
+            p = top.add_parser(path[0], help=help_text)
+        else:
+            if path[0] not in groups:
+                g = top.add_parser(path[0], help=GROUPS[path[0]])
+                groups[path[0]] = g.add_subparsers(dest=f"{path[0]}_command", required=True)
+            p = groups[path[0]].add_parser(path[1], help=help_text)
+        for flags, kwargs in own:
+            p.add_argument(*flags, **kwargs)
+        for entry in options:
+            _add_option(p, shared, entry)
+        p.set_defaults(func=handler)
     return parser
 
 

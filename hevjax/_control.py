@@ -54,6 +54,7 @@ from ._powertrain import (
     engine_candidates,
     engine_max_torque,
     engine_optimal_torque,
+    engine_speed,
     engine_torque_for_demand,
     full_torque_candidates,
     step,
@@ -324,12 +325,10 @@ class Heuristic(AbstractController):
     def rule_inputs(params, demand, optimal_line):
         """What the rule reads at a step: ``(P_pwt W, engaged, T_max, T_opt, T_dem)`` (torques N m at the
         step's engine speed, idle speed at least; ``T_dem``: the engine alone meeting the demand)."""
-        t = params.transmission
         wheel_torque, wheel_speed = wheel_demand(params, demand)
         power = wheel_torque * wheel_speed
         engaged = (demand.gear > 0) & (wheel_speed > 0)
-        gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
-        speed = jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
+        speed = engine_speed(params, wheel_speed, demand.gear)
         t_max = engine_max_torque(params, speed)
         t_opt = jnp.minimum(interp1d(speed, params.engine.speed, optimal_line), t_max)
         return power, engaged, t_max, t_opt, engine_torque_for_demand(params, demand)

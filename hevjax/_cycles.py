@@ -106,6 +106,26 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
     """
     path = os.fspath(path)
     name = name or os.path.splitext(os.path.basename(path))[0]
+    header, values, speed_col, slope_col = _parse_cycle_table(path)
+    values = _uniform_time(path, header, values, time_step, resample)
+    speed = values[:, header.index(speed_col)] / _SPEED_COLUMNS[speed_col]
+    neg = np.flatnonzero(speed < 0)
+    if neg.size:
+        raise ValueError(f"cycle file {path!r} row {neg[0] + 1} column {speed_col}: "
+                         f"{values[neg[0], header.index(speed_col)]:g}; allowed: >= 0")
+    accel = np.diff(speed) / time_step
+    fast = np.flatnonzero(np.abs(accel) > MAX_ACCELERATION)
+    if fast.size:
+        r = fast[0] + 2
+        raise ValueError(f"cycle file {path!r} row {r}: acceleration {accel[fast[0]]:.3g} m/s^2; "
+                         f"allowed: within +-{MAX_ACCELERATION:g} m/s^2")
+    slope = np.zeros_like(speed) if slope_col is None else _slope(path, slope_col, values[:, header.index(slope_col)])
+    return Cycle(name=name, speed=speed, slope=slope, time_step=time_step)
+
+
+def _parse_cycle_table(path: str):
+    """The header, the values (samples x columns, finite floats) and the speed and slope columns
+    (``None``: no slope) of a cycle CSV; ``ValueError`` naming the row and column otherwise."""
     rows = _read_rows(path)
     if not rows:
         raise ValueError(f"cycle file {path!r} is empty; allowed: a header and at least 2 samples")
@@ -136,6 +156,11 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
                 raise ValueError(f"cycle file {path!r} row {r + 1} column {header[c]}: {text!r}; "
                                  "allowed: a finite number")
             values[r, c] = x
+    return header, values, speed_cols[0], (slope_cols[0] if slope_cols else None)
+
+
+def _uniform_time(path: str, header: list, values: np.ndarray, time_step: float, resample: bool) -> np.ndarray:
+    """``values`` on uniform steps of ``time_step`` s: checked, or (``resample``) interpolated onto them."""
     time = values[:, header.index("time_s")]
     dt = np.diff(time)
     if resample:
@@ -154,32 +179,21 @@ def load_cycle_csv(path: "str | os.PathLike", name: str | None = None, time_step
         raise ValueError(f"cycle file {path!r} row {r}: time_s {time[r - 1]:g} after {time[r - 2]:g}; "
                          f"allowed: increasing in uniform steps of {time_step:g} s; to interpolate onto "
                          f"{time_step:g} s steps, pass resample=True (CLI: --resample)")
-    speed = values[:, header.index(speed_cols[0])] / _SPEED_COLUMNS[speed_cols[0]]
-    neg = np.flatnonzero(speed < 0)
-    if neg.size:
-        raise ValueError(f"cycle file {path!r} row {neg[0] + 1} column {speed_cols[0]}: "
-                         f"{values[neg[0], header.index(speed_cols[0])]:g}; allowed: >= 0")
-    accel = np.diff(speed) / time_step
-    fast = np.flatnonzero(np.abs(accel) > MAX_ACCELERATION)
-    if fast.size:
-        r = fast[0] + 2
-        raise ValueError(f"cycle file {path!r} row {r}: acceleration {accel[fast[0]]:.3g} m/s^2; "
-                         f"allowed: within +-{MAX_ACCELERATION:g} m/s^2")
-    if slope_cols:
-        col = slope_cols[0]
-        s = values[:, header.index(col)]
-        slope = np.arctan(s / 100.0) if col == "grade_pct" else s
-        steep = np.flatnonzero(np.abs(slope) > MAX_SLOPE * (1 + 1e-12))
-        if steep.size:
-            r, x = steep[0], s[steep[0]]
-            shown = f"{x:g} % grade" if col == "grade_pct" else f"{x:g} rad ({math.degrees(x):.3g} deg)"
-            warn_implausible(f"cycle file {path!r} row {r + 1} column {col}: {shown} "
-                             f"({steep.size} sample(s) beyond the range); implausible for a road; plausible: "
-                             f"within +-{MAX_SLOPE:.4f} rad (+-{math.degrees(MAX_SLOPE):.1f} deg, "
-                             f"+-{100 * MAX_GRADE:g} % grade)")
-    else:
-        slope = np.zeros_like(speed)
-    return Cycle(name=name, speed=speed, slope=slope, time_step=time_step)
+    return values
+
+
+def _slope(path: str, col: str, s: np.ndarray) -> np.ndarray:
+    """The slope in rad from column ``col`` (``slope_rad`` or ``grade_pct``); a warning beyond MAX_SLOPE."""
+    slope = np.arctan(s / 100.0) if col == "grade_pct" else s
+    steep = np.flatnonzero(np.abs(slope) > MAX_SLOPE * (1 + 1e-12))
+    if steep.size:
+        r, x = steep[0], s[steep[0]]
+        shown = f"{x:g} % grade" if col == "grade_pct" else f"{x:g} rad ({math.degrees(x):.3g} deg)"
+        warn_implausible(f"cycle file {path!r} row {r + 1} column {col}: {shown} "
+                         f"({steep.size} sample(s) beyond the range); implausible for a road; plausible: "
+                         f"within +-{MAX_SLOPE:.4f} rad (+-{math.degrees(MAX_SLOPE):.1f} deg, "
+                         f"+-{100 * MAX_GRADE:g} % grade)")
+    return slope
 
 
 def resample_cycle(cycle: Cycle, time_step: float) -> Cycle:

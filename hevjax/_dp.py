@@ -42,6 +42,7 @@ is feasible. Everything is ``vmap``-able over a batch of exogenous series.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, Literal
 
@@ -420,55 +421,23 @@ def dp_backward_all(problem: _Problem, exogenous, valid, target, terminal_cost, 
     n_controls = problem.controls.shape[0]
     d = problem.states.shape[1]
     j_final, i_final = _terminal(problem, target, terminal_cost)
-    tie, grid_shape = problem.tie, problem.shape
     if i_final is None:
         i_final = jnp.zeros((0,), j_final.dtype)
     n = valid.shape[0]
     chunk = _control_chunk(n_states, n_controls, d, memory_bytes)
     n_chunks = -(-n_controls // chunk)
     policy_dtype = jnp.uint8 if n_controls <= 256 else (jnp.int16 if n_controls <= 32767 else jnp.int32)
+    finish = functools.partial(_finish_step, b, level, store, policy_dtype)
 
     def update(carry, inp):
         (exo, inter), ok_step = inp
         j_next, i_next = carry
         if n_chunks == 1:
             tr = problem.transitions(exo, inter, problem.controls, problem.states)
-            red = _reduce(b, tr, j_next, i_next, tie, grid_shape)
+            red = _reduce(b, tr, j_next, i_next, problem.tie, problem.shape)
         else:
-            def chunked(a):
-                pad = n_chunks * chunk - n_controls
-                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
-                return a.reshape((n_chunks, chunk) + a.shape[1:])
-
-            real = (jnp.arange(n_chunks * chunk) < n_controls).reshape(n_chunks, chunk)
-
-            def body(acc, inp):
-                c, m, mask, k = inp
-                tr = problem.transitions(exo, m, c, problem.states)
-                tr = tr[:3] + (tr[3] & mask[None, :],) + tr[4:]
-                r = _reduce(b, tr, j_next, i_next, tie, grid_shape)
-                return _merge(b, acc, r, k * chunk, tie), None
-
-            inf = jnp.full(n_states, jnp.inf)
-            last = jnp.full(n_states, jnp.iinfo(jnp.int32).max, jnp.int32)
-            init = (inf, last, inf) if level else (inf, last)
-            red, _ = jax.lax.scan(body, init, (chunked(problem.controls), jax.tree_util.tree_map(chunked, inter),
-                                               real, jnp.arange(n_chunks, dtype=jnp.int32)))
+            red = _reduce_chunked(problem, exo, inter, j_next, i_next, chunk, n_chunks)
         return finish(carry, red, ok_step)
-
-    def finish(carry, red, ok_step):
-        j_next, i_next = carry
-        j, lev, u = _finish(b, red)
-        j = jnp.where(ok_step, j, j_next)
-        if level:
-            lev = jnp.where(ok_step, lev, i_next)
-            reachable_set = jnp.isfinite(lev)
-            out_j = jnp.where(reachable_set, j, jnp.inf)
-            j = jnp.where(reachable_set, j, 0.0)  # the carry stays finite (see _reduce)
-        else:
-            lev, out_j = i_next, j
-        u = jnp.where(ok_step, u, 0).astype(policy_dtype)
-        return (j, lev), (u if store == "policy" else (out_j, lev))
 
     xs = ((exogenous, problem.intermediates(exogenous)), valid)
     # blocks of steps: the transitions of a block are computed at once, outside the inner loop
@@ -476,30 +445,7 @@ def dp_backward_all(problem: _Problem, exogenous, valid, target, terminal_cost, 
     stored = d * 12 + 8 + 1 + (8 if level else 0)
     steps = 1 if n_chunks > 1 else int(min(n, memory_bytes // max(1, n_states * n_controls * stored)))
     if steps >= 2:
-        n_blocks = -(-n // steps)
-        steps = -(-n // n_blocks)  # the same number of blocks, the least padding
-        extra = n_blocks * steps - n
-
-        def blocked(a, fill=None):
-            pad = jnp.repeat(a[-1:], extra, axis=0) if fill is None else jnp.full((extra,) + a.shape[1:], fill)
-            a = jnp.concatenate([a, pad]) if extra else a
-            return a.reshape((n_blocks, steps) + a.shape[1:])
-
-        exo_p, inter_p = jax.tree_util.tree_map(blocked, xs[0])
-        valid_p = blocked(valid, False)  # padding: identity steps
-
-        def outer(carry, block):
-            (exo_b, inter_b), valid_b = block
-            trans = jax.vmap(lambda e, m: problem.transitions(e, m, problem.controls, problem.states))(exo_b, inter_b)
-
-            def inner(c, x):
-                tr, ok_step = x
-                return finish(c, _reduce(b, tr, c[0], c[1], tie, grid_shape), ok_step)
-
-            return jax.lax.scan(inner, carry, (trans, valid_b), reverse=True)
-
-        _, outs = jax.lax.scan(outer, (j_final, i_final), ((exo_p, inter_p), valid_p), reverse=True)
-        outs = jax.tree_util.tree_map(lambda a: a.reshape((n_blocks * steps,) + a.shape[2:])[:n], outs)
+        outs = _backward_blocked(problem, finish, xs, (j_final, i_final), steps)
     else:
         _, outs = jax.lax.scan(update, (j_final, i_final), xs, reverse=True)
 
@@ -509,6 +455,80 @@ def dp_backward_all(problem: _Problem, exogenous, valid, target, terminal_cost, 
     j_all = jnp.concatenate([js, j_final[None]], axis=0)
     l_all = jnp.concatenate([ls, i_final[None]], axis=0) if level else None
     return j_all, l_all, None
+
+
+def _finish_step(b, level, store, policy_dtype, carry, red, ok_step):
+    """One backward step's value (and level set) from the reduction ``red``; masked steps keep ``carry``."""
+    j_next, i_next = carry
+    j, lev, u = _finish(b, red)
+    j = jnp.where(ok_step, j, j_next)
+    if level:
+        lev = jnp.where(ok_step, lev, i_next)
+        reachable_set = jnp.isfinite(lev)
+        out_j = jnp.where(reachable_set, j, jnp.inf)
+        j = jnp.where(reachable_set, j, 0.0)  # the carry stays finite (see _reduce)
+    else:
+        lev, out_j = i_next, j
+    u = jnp.where(ok_step, u, 0).astype(policy_dtype)
+    return (j, lev), (u if store == "policy" else (out_j, lev))
+
+
+def _reduce_chunked(problem: _Problem, exo, inter, j_next, i_next, chunk, n_chunks):
+    """:func:`_reduce` over the controls in ``n_chunks`` chunks of ``chunk`` (a loop), merged."""
+    b, n_states, n_controls = problem.boundary, problem.states.shape[0], problem.controls.shape[0]
+
+    def chunked(a):
+        pad = n_chunks * chunk - n_controls
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+    real = (jnp.arange(n_chunks * chunk) < n_controls).reshape(n_chunks, chunk)
+
+    def body(acc, inp):
+        c, m, mask, k = inp
+        tr = problem.transitions(exo, m, c, problem.states)
+        tr = tr[:3] + (tr[3] & mask[None, :],) + tr[4:]
+        r = _reduce(b, tr, j_next, i_next, problem.tie, problem.shape)
+        return _merge(b, acc, r, k * chunk, problem.tie), None
+
+    inf = jnp.full(n_states, jnp.inf)
+    last = jnp.full(n_states, jnp.iinfo(jnp.int32).max, jnp.int32)
+    init = (inf, last, inf) if isinstance(b, LevelSet) else (inf, last)
+    red, _ = jax.lax.scan(body, init, (chunked(problem.controls), jax.tree_util.tree_map(chunked, inter),
+                                       real, jnp.arange(n_chunks, dtype=jnp.int32)))
+    return red
+
+
+def _backward_blocked(problem: _Problem, finish, xs, carry0, steps):
+    """The backward loop in blocks of ``steps`` steps: each block's transitions at once (vectorised over
+    steps), then the loop over the block's steps; padding steps are identity steps."""
+    b = problem.boundary
+    (exogenous, intermediates), valid = xs
+    n = valid.shape[0]
+    n_blocks = -(-n // steps)
+    steps = -(-n // n_blocks)  # the same number of blocks, the least padding
+    extra = n_blocks * steps - n
+
+    def blocked(a, fill=None):
+        pad = jnp.repeat(a[-1:], extra, axis=0) if fill is None else jnp.full((extra,) + a.shape[1:], fill)
+        a = jnp.concatenate([a, pad]) if extra else a
+        return a.reshape((n_blocks, steps) + a.shape[1:])
+
+    exo_p, inter_p = jax.tree_util.tree_map(blocked, (exogenous, intermediates))
+    valid_p = blocked(valid, False)  # padding: identity steps
+
+    def outer(carry, block):
+        (exo_b, inter_b), valid_b = block
+        trans = jax.vmap(lambda e, m: problem.transitions(e, m, problem.controls, problem.states))(exo_b, inter_b)
+
+        def inner(c, x):
+            tr, ok_step = x
+            return finish(c, _reduce(b, tr, c[0], c[1], problem.tie, problem.shape), ok_step)
+
+        return jax.lax.scan(inner, carry, (trans, valid_b), reverse=True)
+
+    _, outs = jax.lax.scan(outer, carry0, ((exo_p, inter_p), valid_p), reverse=True)
+    return jax.tree_util.tree_map(lambda a: a.reshape((n_blocks * steps,) + a.shape[2:])[:n], outs)
 
 
 # ---------------------------------------------------------------------------------------------

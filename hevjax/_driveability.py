@@ -40,7 +40,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._control import FREE, OFF, ON, AbstractController, EngineConstraint
-from ._powertrain import CandidateTable, Control, Demand, engine_torque_for_demand, step, wheel_demand
+from ._powertrain import CandidateTable, Control, Demand, engine_torque_for_demand, model_gear, step, wheel_demand
 
 KMH = 1 / 3.6
 
@@ -140,8 +140,6 @@ class NoiseRules(_Rule):
     def torque_cap(self, params, speed):
         """The rule-2 cap at ``speed`` (m/s): the line through the engine torques needed at
         ``off_below`` and ``cap_until`` with ``reference_acceleration`` on a flat road."""
-        from ._sdp import model_gear
-
         def needed(v):
             a = self.reference_acceleration
             d = Demand(speed=v, acceleration=a, slope=jnp.zeros_like(v), gear=model_gear(params, v, a))

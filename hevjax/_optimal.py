@@ -186,7 +186,7 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
                 reachable=reachable, converged=reachable & (np.abs(final - target) <= soc_tolerance))
 
 
-def _dp_model(params, n_torques, event_cost=None):
+def vehicle_dp_model(params, n_torques, event_cost=None):
     """HEV model for the generic DP: state (SOC,) or, with an event cost, (SOC, engine on).
 
     A :class:`hevjax.dp.SplitModel`: the drive (:func:`hevjax.drive_stage`: engine, fuel,
@@ -221,7 +221,7 @@ def dp_controls(n_torques: int):
 def _dp_batch(params, speed, slope, n_steps, soc_grid, n_torques, soc_tolerance, event_cost, boundary, memory_mb):
     from ._powertrain import cycle_demand
 
-    model = _dp_model(params, n_torques, event_cost)
+    model = vehicle_dp_model(params, n_torques, event_cost)
     eps = 1e-9  # grid nodes on the edge of the window belong to it
     low = (params.soc_target - soc_tolerance - eps)[None]
     high = (params.soc_target + soc_tolerance + eps)[None]

@@ -224,13 +224,48 @@ def soc_derivative_current(battery: Battery, current):
     return jnp.where(current < 0, current * battery.faradaic_efficiency, current)
 
 
+def gear_ratio(params: VehicleParams, gear):
+    """``(ratio, efficiency)`` from the crankshaft to the wheels in ``gear`` (1..n; neutral, 0, reads
+    gear 1's): the gear's times the differential's, dimensionless."""
+    t = params.transmission
+    gi = jnp.clip(gear - 1, 0, t.gear_ratios.shape[0] - 1)
+    return t.gear_ratios[gi] * t.differential_ratio, t.gear_efficiencies[gi] * t.differential_efficiency
+
+
+def engine_speed(params: VehicleParams, wheel_speed, gear):
+    """Speed of a running engine (rad/s) at ``wheel_speed`` (rad/s) in ``gear``: through the gear and
+    the differential, idle speed at least."""
+    t = params.transmission
+    gi = jnp.clip(gear - 1, 0, t.gear_ratios.shape[0] - 1)
+    return jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
+
+
+def model_gear(params: VehicleParams, speed, acceleration):
+    """Memoryless gear at ``speed`` (m/s) and ``acceleration`` (m/s^2), as the SDP model drives it:
+    the lowest gear below its up-shift speed when accelerating, else the highest above its
+    down-shift speed; int32, 0 = neutral (standstill, not pulling away)."""
+    t = params.transmission
+    n = t.gear_ratios.shape[0]
+    w = speed / params.chassis.wheel_radius * t.gear_ratios * t.differential_ratio   # per gear, rad/s
+    g = jnp.arange(1, n + 1)
+    below_up = (w <= t.shift_up_speed) | (g == n)
+    above_down = (w >= t.shift_down_speed) | (g == 1)
+    lowest = jnp.min(jnp.where(below_up, g, n))
+    highest = jnp.max(jnp.where(above_down, g, 1))
+    gear = jnp.where(acceleration > 0, lowest, highest)
+    return jnp.where(speed > 0, gear, jnp.where(acceleration > 0, 1, 0)).astype(jnp.int32)
+
+
+def grid_demand(params: VehicleParams, speed, acceleration) -> Demand:
+    """The :class:`Demand` of a driver state ``(v, a)`` on a flat road: ``a >= -v/dt``, :func:`model_gear`."""
+    a = jnp.maximum(acceleration, -speed / params.time_step)
+    return Demand(speed=speed, acceleration=a, slope=jnp.zeros_like(speed), gear=model_gear(params, speed, a))
+
+
 def engine_torque_for_demand(params: VehicleParams, demand: Demand):
     """Crankshaft torque that alone meets a positive wheel demand in the step's gear (N m, >= 0)."""
-    t = params.transmission
     torque, _ = wheel_demand(params, demand)
-    gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
-    ratio = t.gear_ratios[gi] * t.differential_ratio
-    eff = t.gear_efficiencies[gi] * t.differential_efficiency
+    ratio, eff = gear_ratio(params, demand.gear)
     return jnp.where((demand.gear > 0) & (torque > 0), torque / (ratio * eff), 0.0)
 
 
@@ -281,9 +316,7 @@ def drive_stage(params: VehicleParams, control: Control, demand: Demand) -> Driv
     moving = wheel_speed > 0
 
     # engine path (thesis 1.17-1.19): power always flows engine -> wheels
-    gi = jnp.clip(demand.gear - 1, 0, tr.gear_ratios.shape[0] - 1)
-    engine_ratio = tr.gear_ratios[gi] * tr.differential_ratio
-    engine_eff = tr.gear_efficiencies[gi] * tr.differential_efficiency
+    engine_ratio, engine_eff = gear_ratio(params, demand.gear)
     engaged = (demand.gear > 0) & moving
     on = control.engine_on
     running = on & engaged
@@ -419,11 +452,8 @@ def engine_candidates(params: VehicleParams, demand: Demand, n: int) -> Control:
     (:func:`engine_torque_for_demand`, capped at ``T_max``; 0 N m when the wheels brake).
     ``n`` is static. Returns a :class:`Control` with leading axis ``n + 2``.
     """
-    t = params.transmission
     _, wheel_speed = wheel_demand(params, demand)
-    gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
-    speed = jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
-    t_max = engine_max_torque(params, speed)
+    t_max = engine_max_torque(params, engine_speed(params, wheel_speed, demand.gear))
     levels = jnp.linspace(0.0, 1.0, n) * t_max
     exact = jnp.minimum(engine_torque_for_demand(params, demand), t_max).astype(levels.dtype)
     return Control(engine_on=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(n + 1, bool)]),

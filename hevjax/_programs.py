@@ -248,14 +248,32 @@ def _prepare(fn, args, kwargs, arrays, folder, key):
     exe_path = os.path.join(folder, f"{key}-{_machine_key()}.exe")
     compiled = _load_executable(exe_path) if os.path.exists(exe_path) else None
     if compiled is None:
-        compiled = _compile(exported, arrays)
-        _keep_executable(exe_path, compiled)
+        compiled, from_jax_cache = _compile(exported, arrays)
+        if not from_jax_cache:
+            _keep_executable(exe_path, compiled)
     return compiled, skeleton
 
 
+_compiling = threading.local()  # per thread: did the compilation under way come from JAX's cache
+
+
+def _note_cache_hit(event: str, *args, **kwargs) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _compiling.cache_hit = True
+
+
+jax.monitoring.register_event_listener(_note_cache_hit)
+
+
 def _compile(exported, arrays):
+    """``(compiled, from_jax_cache)``. An executable that JAX loaded from its persistent cache is not
+    kept: serialised again, it can lose kernels (XLA:CPU, jax 0.10: loading it fails with "Function
+    ... not found"), so only freshly compiled executables are written (the next process then loads
+    JAX's cached one, as before)."""
     specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=_weak(x)) for a, x in zip(exported.in_avals, arrays)]
-    return jax.jit(exported.call).lower(*specs).compile()
+    _compiling.cache_hit = False
+    compiled = jax.jit(exported.call).lower(*specs).compile()
+    return compiled, _compiling.cache_hit
 
 
 @functools.lru_cache(maxsize=1)

@@ -53,12 +53,13 @@ from ._optimal import _UNMET
 from ._policy_iteration import AbstractMDP, PIResult, PISolution, policy_iteration
 from ._powertrain import (
     Control,
-    Demand,
     PowertrainState,
     candidate_count,
     engine_candidates,
     evaluate_candidates,
     full_torque_candidates,
+    grid_demand,
+    model_gear as model_gear,  # re-exported: it was defined here
     step,
 )
 
@@ -107,26 +108,6 @@ def sdp_grid(params, *, n_soc: int = 41, top_speed: float | None = None, speed_s
     soc = np.linspace(float(params.battery.soc_min), float(params.battery.soc_max), int(n_soc))
     return SDPGrid(soc=jnp.asarray(soc), speed=jnp.asarray(np.arange(n_v) * speed_step),
                    acceleration=jnp.asarray(np.arange(-n_a, n_a + 1) * acceleration_step))
-
-
-def model_gear(params, speed, acceleration):
-    """Memoryless gear of the SDP model (see the module docstring); int32, 0 = neutral."""
-    t = params.transmission
-    n = t.gear_ratios.shape[0]
-    w = speed / params.chassis.wheel_radius * t.gear_ratios * t.differential_ratio   # per gear, rad/s
-    g = jnp.arange(1, n + 1)
-    below_up = (w <= t.shift_up_speed) | (g == n)
-    above_down = (w >= t.shift_down_speed) | (g == 1)
-    lowest = jnp.min(jnp.where(below_up, g, n))
-    highest = jnp.max(jnp.where(above_down, g, 1))
-    gear = jnp.where(acceleration > 0, lowest, highest)
-    return jnp.where(speed > 0, gear, jnp.where(acceleration > 0, 1, 0)).astype(jnp.int32)
-
-
-def grid_demand(params, speed, acceleration) -> Demand:
-    """The :class:`Demand` of the grid state ``(v, a)``: flat road, ``a >= -v/dt``, :func:`model_gear`."""
-    a = jnp.maximum(acceleration, -speed / params.time_step)
-    return Demand(speed=speed, acceleration=a, slope=jnp.zeros_like(speed), gear=model_gear(params, speed, a))
 
 
 def _normal_cells(edges, mean, std):
@@ -414,7 +395,7 @@ class SDPMap(eqx.Module):
         return self
 
 
-def _map_from_solution(params, model, grid, tables, sol: PISolution, alpha, beta, n_torques) -> SDPMap:
+def sdp_map_from_solution(params, model, grid, tables, sol: PISolution, alpha, beta, n_torques) -> SDPMap:
     on = tables.engine_on[sol.policy]
     vi = jnp.arange(grid.speed.shape[0])[None, :, None, None]
     ai = jnp.arange(grid.acceleration.shape[0])[None, None, :, None]
@@ -514,7 +495,8 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
         raise ValueError(f"batch_mode {batch_mode!r}; allowed: 'sequential', 'vmap'")
     jax.block_until_ready(sols)
     solve_s = time.perf_counter() - t1
-    maps = [_map_from_solution(params, model, grid, tables, s, a, b, n_torques) for s, a, b in zip(sols, a_arr, b_arr)]
+    maps = [sdp_map_from_solution(params, model, grid, tables, s, a, b, n_torques)
+            for s, a, b in zip(sols, a_arr, b_arr)]
     info = dict(build_s=build_s, solve_s=solve_s, states=int(np.prod(grid.shape)), controls=candidate_count(n_torques),
                 fallback_states=int(np.asarray(tables.fallback).sum()), evaluation=evaluation,
                 products=[int(s.products) for s in sols])

@@ -44,8 +44,8 @@ from jaxtyping import Array, Float
 from ._artefact import (FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_arrays, load_npz, one_of, save_npz,
                         warn_invalid_cache, within)
 from ._control import AbstractController, EngineConstraint, feasible_control
-from ._powertrain import Control, engine_max_torque, wheel_demand
-from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint, grid_demand
+from ._powertrain import Control, engine_max_torque, engine_speed, grid_demand, wheel_demand
+from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint
 
 POLICY_FORMAT = "hevjax.SDPPolicy/2"  # /2: a content checksum
 VISIT_SEED = 1  # seed of the cycles whose visited states weight the training (random100 uses 0)
@@ -182,11 +182,8 @@ def map_fingerprint(sdp_map: SDPMap) -> str:
 def _full_load_torque(params, demand):
     """Full-load torque (N m) at the step's engine speed (idle speed at least), as
     :func:`hevjax.engine_candidates` computes it."""
-    t = params.transmission
     _, wheel_speed = wheel_demand(params, demand)
-    gi = jnp.clip(demand.gear - 1, 0, t.gear_ratios.shape[0] - 1)
-    speed = jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
-    return engine_max_torque(params, speed)
+    return engine_max_torque(params, engine_speed(params, wheel_speed, demand.gear))
 
 
 class SDPMLP(AbstractController):
@@ -342,44 +339,10 @@ def grid_agreement(policy: SDPPolicy, params, sdp_map: SDPMap, weights=None) -> 
     return res
 
 
-def fit_sdp_policy(sdp_map: SDPMap, params, *, hidden=(64, 64, 64), steps: int = 12000, batch: int = 4096,
-                   learning_rate: float = 3e-3, torque_weight: float = 10.0, weights=None, uniform_share: float = 0.05,
-                   fallback_weight: float = 0.0, activation: str = "tanh", torque_mode: str = "newton_metre",
-                   dtype: str = "float32", seed: int = 0, progress=None) -> tuple[SDPPolicy, dict]:
-    """Fit a :class:`PolicyNet` to ``sdp_map`` (see the module docstring); float32 training.
-    The defaults are those of :class:`PolicyTraining`.
-
-    ``weights``: per grid state ``(nx, nv, na, 2)`` (e.g. :func:`visit_weights`; ``None``:
-    uniform); ``progress(step, loss)`` is called 10 times. Deterministic given ``seed``.
-    Returns ``(policy, info)``: the policy with its weights rounded to ``dtype`` (what is
-    stored and run), and ``info`` with ``train_s``, ``loss_initial``, ``loss_final`` (minibatch
-    losses, averaged over the first and last 100 steps), ``loss_grid_initial`` /
-    ``loss_grid_final`` (the sampling-weighted loss over all grid states) and the
-    :func:`grid_agreement`.
-    """
-    import optax  # imported here: its import takes 0.1 s, and few commands need it
-    sdp_map.check(params)
-    if dtype not in _DTYPES:
-        raise ValueError(f"dtype {dtype!r}; allowed: {', '.join(_DTYPES)}")
-    steps, batch = int(steps), int(batch)
-    if steps < 1 or batch < 1:
-        raise ValueError(f"steps {steps}, batch {batch}; allowed: positive integers")
-    t0 = time.perf_counter()
-    g = sdp_map.grid
-    lo = np.array([float(g.soc[0]), float(g.speed[0]), float(g.acceleration[0])])
-    hi = np.array([float(g.soc[-1]), float(g.speed[-1]), float(g.acceleration[-1])])
-    scale = 1.0 if torque_mode == "fraction" else float(params.engine.max_torque)
-    key_init, key_batches = jax.random.split(jax.random.PRNGKey(int(seed)))
-    net = PolicyNet.create(key_init, lo, hi, scale, hidden=hidden, activation=activation, torque_mode=torque_mode)
-    p = sampling_probabilities(sdp_map, weights, uniform_share=uniform_share, fallback_weight=fallback_weight)
-    x, v, a, e = _grid_states(sdp_map)
-    feats = np.asarray(net.features(jnp.asarray(x), jnp.asarray(v), jnp.asarray(a), jnp.asarray(e)), np.float32)
-    on, target = _targets(params, sdp_map, torque_mode)
-    keep = np.flatnonzero(p.ravel() > 0)
-    f32 = lambda z: jnp.asarray(z, jnp.float32)  # noqa: E731
-    data = (f32(feats[keep]), f32(on[keep]), f32(target[keep] / scale))
-    probs = f32(p.ravel()[keep] / p.ravel()[keep].sum())
-    cdf = jnp.asarray(np.cumsum(p.ravel()[keep] / p.ravel()[keep].sum()), jnp.float32)
+def _train(net, data, probs, cdf, *, steps, batch, learning_rate, torque_weight, key):
+    """Adam with a cosine schedule on minibatches drawn by inverse-CDF sampling of ``cdf``; returns the
+    trained net, the per-step losses, the grid loss before training and the grid-loss function."""
+    import optax
 
     def loss_terms(net, z, y_on, y_t):
         out = net.apply(z)
@@ -411,8 +374,51 @@ def fit_sdp_policy(sdp_map: SDPMap, params, *, hidden=(64, 64, 64), steps: int =
         return float(jnp.sum(probs * loss_terms(n, *data)))
 
     loss_grid_initial = grid_loss(net)
-    layers, losses = train(net.layers, key_batches)
-    net = with_layers(layers)
+    layers, losses = train(net.layers, key)
+    return with_layers(layers), losses, loss_grid_initial, grid_loss
+
+
+def fit_sdp_policy(sdp_map: SDPMap, params, *, hidden=(64, 64, 64), steps: int = 12000, batch: int = 4096,
+                   learning_rate: float = 3e-3, torque_weight: float = 10.0, weights=None, uniform_share: float = 0.05,
+                   fallback_weight: float = 0.0, activation: str = "tanh", torque_mode: str = "newton_metre",
+                   dtype: str = "float32", seed: int = 0, progress=None) -> tuple[SDPPolicy, dict]:
+    """Fit a :class:`PolicyNet` to ``sdp_map`` (see the module docstring); float32 training.
+    The defaults are those of :class:`PolicyTraining`.
+
+    ``weights``: per grid state ``(nx, nv, na, 2)`` (e.g. :func:`visit_weights`; ``None``:
+    uniform); ``progress(step, loss)`` is called 10 times. Deterministic given ``seed``.
+    Returns ``(policy, info)``: the policy with its weights rounded to ``dtype`` (what is
+    stored and run), and ``info`` with ``train_s``, ``loss_initial``, ``loss_final`` (minibatch
+    losses, averaged over the first and last 100 steps), ``loss_grid_initial`` /
+    ``loss_grid_final`` (the sampling-weighted loss over all grid states) and the
+    :func:`grid_agreement`.
+    """
+    sdp_map.check(params)
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype {dtype!r}; allowed: {', '.join(_DTYPES)}")
+    steps, batch = int(steps), int(batch)
+    if steps < 1 or batch < 1:
+        raise ValueError(f"steps {steps}, batch {batch}; allowed: positive integers")
+    t0 = time.perf_counter()
+    g = sdp_map.grid
+    lo = np.array([float(g.soc[0]), float(g.speed[0]), float(g.acceleration[0])])
+    hi = np.array([float(g.soc[-1]), float(g.speed[-1]), float(g.acceleration[-1])])
+    scale = 1.0 if torque_mode == "fraction" else float(params.engine.max_torque)
+    key_init, key_batches = jax.random.split(jax.random.PRNGKey(int(seed)))
+    net = PolicyNet.create(key_init, lo, hi, scale, hidden=hidden, activation=activation, torque_mode=torque_mode)
+    p = sampling_probabilities(sdp_map, weights, uniform_share=uniform_share, fallback_weight=fallback_weight)
+    x, v, a, e = _grid_states(sdp_map)
+    feats = np.asarray(net.features(jnp.asarray(x), jnp.asarray(v), jnp.asarray(a), jnp.asarray(e)), np.float32)
+    on, target = _targets(params, sdp_map, torque_mode)
+    keep = np.flatnonzero(p.ravel() > 0)
+    f32 = lambda z: jnp.asarray(z, jnp.float32)  # noqa: E731
+    data = (f32(feats[keep]), f32(on[keep]), f32(target[keep] / scale))
+    probs = f32(p.ravel()[keep] / p.ravel()[keep].sum())
+    cdf = jnp.asarray(np.cumsum(p.ravel()[keep] / p.ravel()[keep].sum()), jnp.float32)
+
+    net, losses, loss_grid_initial, grid_loss = _train(net, data, probs, cdf, steps=steps, batch=batch,
+                                                       learning_rate=learning_rate, torque_weight=torque_weight,
+                                                       key=key_batches)
     losses = np.asarray(losses)
     if progress is not None:
         for s in np.linspace(steps / 10, steps, 10).astype(int):

@@ -135,23 +135,11 @@ def _scan_lane(params, controller, demand, valid, soc0, trajectory, precompute, 
     totals (a dict; for ``packed`` a ``(slots, fields)`` record per cycle, see :func:`_record`),
     the trajectory and, for ``packed``, the names of the records' rule counters (else ``None``)."""
     n = valid.shape[0]
-    dt = params.time_step
     zero = jnp.zeros_like(params.soc_initial)
-    zero_i = jnp.zeros((), jnp.int32)
     per_step = packed is not None and packed.get("controller") is not None
     one_ctrl = jax.tree_util.tree_map(lambda a: a[0], packed["controller"]) if per_step else controller
-    n_bins = len(DWELL_BIN_EDGES_S) - 1
     edges = jnp.asarray(DWELL_BIN_EDGES_S[1:-1], zero.dtype)
-
-    def start(soc, ctrl):
-        # the state, the controller state and the running totals at a cycle's start, packed so that a
-        # step updates each kind in one operation (bit for bit the sums of before): floats added, counts
-        # added, the SOC range, the OR of the Status bits
-        soc = jnp.asarray(soc, zero.dtype)
-        acc = dict(sums=jnp.zeros(len(_SUMS) + len(PATHWAY_KEYS), zero.dtype),
-                   counts=jnp.zeros(len(_COUNTS) + n_bins, jnp.int32), soc_min=soc, soc_max=soc,
-                   last_event=zero_i - 1, status=zero_i)
-        return PowertrainState(soc=soc, engine_on=jnp.zeros((), bool)), ctrl.init(params), acc
+    start = lambda soc, ctrl: _lane_start(params, soc, ctrl)  # noqa: E731
 
     if packed is None:
         carry0 = start(soc0, controller)
@@ -179,24 +167,7 @@ def _scan_lane(params, controller, demand, valid, soc0, trajectory, precompute, 
         keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
         state_next = jax.tree_util.tree_map(keep, new, state)
         cstate_next = jax.tree_util.tree_map(keep, cstate_new, cstate)
-        oki = ok.astype(jnp.int32)
-        event = ok & (r.engine_on != state.engine_on)
-        dwell_s = (k - acc["last_event"]).astype(zero.dtype) * dt
-        counted = event & (acc["last_event"] >= 0)
-        energies = pathway_energies(params, d, r)
-        step_sums = jnp.stack([r.fuel, mean_speed(params, d) * dt, jnp.where(r.engine_on, dt, 0.0)]
-                              + [energies[key] for key in PATHWAY_KEYS])
-        dwell_bin = jnp.sum(dwell_s >= edges)  # = hevjax._metrics.dwell_bin, without a loop
-        step_counts = jnp.concatenate([
-            jnp.stack([event.astype(jnp.int32), (counted & (dwell_s < SHORT_DWELL_S)).astype(jnp.int32),
-                       oki * ((r.status & Status.DEMAND_UNMET) != 0), oki * (r.status != 0),
-                       oki * r.engine_saturated]),
-            counted.astype(jnp.int32) * (jnp.arange(n_bins) == dwell_bin)])
-        acc = dict(sums=acc["sums"] + jnp.where(ok, step_sums, 0.0), counts=acc["counts"] + step_counts,
-                   soc_min=jnp.minimum(acc["soc_min"], state_next.soc),
-                   soc_max=jnp.maximum(acc["soc_max"], state_next.soc),
-                   last_event=jnp.where(event, k, acc["last_event"]),
-                   status=acc["status"] | jnp.where(ok, r.status, 0))
+        acc = _accumulate(params, acc, state, state_next, r, d, ok, k, edges)
         out = r if trajectory else None
         if packed is None:
             return (state_next, cstate_next, acc), out
@@ -217,38 +188,82 @@ def _scan_lane(params, controller, demand, valid, soc0, trajectory, precompute, 
         # blocks of steps: the step tables of a block at once (vectorised over steps and candidates),
         # then the loop over the block's steps reads them (they cross the inner loop's boundary, so
         # they are evaluated once; see hevjax.battery_stage)
-        steps = _block_steps(n, table_bytes, lanes)
-        n_blocks = -(-n // steps)
-        steps = -(-n // n_blocks)  # the same number of blocks, the least padding
-        extra = n_blocks * steps - n
-
-        def blocked(a):
-            a = jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)]) if extra else a
-            return a.reshape((n_blocks, steps) + a.shape[1:])
-
-        # padding: masked steps (k >= n), which record nothing
-        padded_k = jnp.arange(n_blocks * steps, dtype=jnp.int32)
-        valid_b = jnp.concatenate([valid, jnp.zeros(extra, bool)]) if extra else valid
-
-        def outer(carry, x):
-            d, k, ok, rest = x
-            if per_step:
-                tables = jax.vmap(lambda c, dd: c.step_table(params, dd))(rest[-1], d)
-            else:
-                tables = jax.vmap(controller.step_table, in_axes=(None, 0))(params, d)
-            d = Demand(speed=d.speed, acceleration=d.acceleration, slope=d.slope, gear=d.gear, candidates=tables)
-            return jax.lax.scan(body, carry, (d, ok, k) + rest)
-
-        xs = (jax.tree_util.tree_map(blocked, demand), padded_k.reshape(n_blocks, steps),
-              valid_b.reshape(n_blocks, steps), jax.tree_util.tree_map(blocked, extra_xs))
-        carry, traj = jax.lax.scan(outer, carry0, xs)
-        traj = jax.tree_util.tree_map(lambda a: a.reshape((n_blocks * steps,) + a.shape[2:])[:n], traj)
+        tables = ((lambda d, rest: jax.vmap(lambda c, dd: c.step_table(params, dd))(rest[-1], d)) if per_step else
+                  (lambda d, rest: jax.vmap(controller.step_table, in_axes=(None, 0))(params, d)))
+        carry, traj = _scan_blocks(body, carry0, demand, valid, extra_xs, tables,
+                                   _block_steps(n, table_bytes, lanes))
     if packed is not None:
         return carry[3], traj, names
     state, cstate, acc = carry
     totals = dict(acc, soc_initial=jnp.asarray(soc0, zero.dtype), soc_final=state.soc,
                   rules=controller.rule_counts(cstate))
     return totals, traj, None
+
+
+def _lane_start(params, soc, ctrl):
+    """The state, the controller state and the running totals at a cycle's start, packed so that a
+    step updates each kind in one operation (bit for bit the sums of before): floats added, counts
+    added, the SOC range, the OR of the Status bits."""
+    dtype = params.soc_initial.dtype
+    zero_i = jnp.zeros((), jnp.int32)
+    soc = jnp.asarray(soc, dtype)
+    acc = dict(sums=jnp.zeros(len(_SUMS) + len(PATHWAY_KEYS), dtype),
+               counts=jnp.zeros(len(_COUNTS) + len(DWELL_BIN_EDGES_S) - 1, jnp.int32), soc_min=soc, soc_max=soc,
+               last_event=zero_i - 1, status=zero_i)
+    return PowertrainState(soc=soc, engine_on=jnp.zeros((), bool)), ctrl.init(params), acc
+
+
+def _accumulate(params, acc: dict, state, state_next, r: StepResult, d: Demand, ok, k, edges) -> dict:
+    """The running totals of :func:`_scan_lane` after step ``k`` (``ok``: a step of the cycle) with
+    result ``r`` from ``state`` to ``state_next``: floats added, counts added, the SOC range, the OR of
+    the Status bits (bit for bit the sums of before)."""
+    dt = params.time_step
+    n_bins = len(DWELL_BIN_EDGES_S) - 1
+    oki = ok.astype(jnp.int32)
+    event = ok & (r.engine_on != state.engine_on)
+    dwell_s = (k - acc["last_event"]).astype(params.soc_initial.dtype) * dt
+    counted = event & (acc["last_event"] >= 0)
+    energies = pathway_energies(params, d, r)
+    step_sums = jnp.stack([r.fuel, mean_speed(params, d) * dt, jnp.where(r.engine_on, dt, 0.0)]
+                          + [energies[key] for key in PATHWAY_KEYS])
+    dwell_bin = jnp.sum(dwell_s >= edges)  # = hevjax._metrics.dwell_bin, without a loop
+    step_counts = jnp.concatenate([
+        jnp.stack([event.astype(jnp.int32), (counted & (dwell_s < SHORT_DWELL_S)).astype(jnp.int32),
+                   oki * ((r.status & Status.DEMAND_UNMET) != 0), oki * (r.status != 0),
+                   oki * r.engine_saturated]),
+        counted.astype(jnp.int32) * (jnp.arange(n_bins) == dwell_bin)])
+    return dict(sums=acc["sums"] + jnp.where(ok, step_sums, 0.0), counts=acc["counts"] + step_counts,
+                soc_min=jnp.minimum(acc["soc_min"], state_next.soc),
+                soc_max=jnp.maximum(acc["soc_max"], state_next.soc),
+                last_event=jnp.where(event, k, acc["last_event"]),
+                status=acc["status"] | jnp.where(ok, r.status, 0))
+
+
+def _scan_blocks(body, carry0, demand: Demand, valid, extra_xs, tables, steps: int):
+    """``lax.scan(body)`` over the steps in blocks of about ``steps``: ``tables(d, rest)`` gives a block's
+    step tables at once (handed to ``body`` in ``demand.candidates``). Padding steps are masked."""
+    n = valid.shape[0]
+    n_blocks = -(-n // steps)
+    steps = -(-n // n_blocks)  # the same number of blocks, the least padding
+    extra = n_blocks * steps - n
+
+    def blocked(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)]) if extra else a
+        return a.reshape((n_blocks, steps) + a.shape[1:])
+
+    # padding: masked steps (k >= n), which record nothing
+    padded_k = jnp.arange(n_blocks * steps, dtype=jnp.int32)
+    valid_b = jnp.concatenate([valid, jnp.zeros(extra, bool)]) if extra else valid
+
+    def outer(carry, x):
+        d, k, ok, rest = x
+        d = Demand(speed=d.speed, acceleration=d.acceleration, slope=d.slope, gear=d.gear, candidates=tables(d, rest))
+        return jax.lax.scan(body, carry, (d, ok, k) + rest)
+
+    xs = (jax.tree_util.tree_map(blocked, demand), padded_k.reshape(n_blocks, steps),
+          valid_b.reshape(n_blocks, steps), jax.tree_util.tree_map(blocked, extra_xs))
+    carry, traj = jax.lax.scan(outer, carry0, xs)
+    return carry, jax.tree_util.tree_map(lambda a: a.reshape((n_blocks * steps,) + a.shape[2:])[:n], traj)
 
 
 def _record(acc, state, rules: dict, names) -> jax.Array:

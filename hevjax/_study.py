@@ -20,6 +20,7 @@ from ._derived import cached_ecms_factor, cached_pmp_solve
 from ._optimal import ECMS, PMP, Replay, dp_solve_cycles
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
+from ._sharding import leading_size
 from ._simulate import (
     fuel_l_per_100km,
     simulate_cycles,
@@ -365,14 +366,29 @@ def calibrate_ecms(params, cycles: list, kps, psis, *, s0=None, n_torques: int =
     controllers = stack_controllers([ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(k), psi=jnp.asarray(q),
                                           n_torques=n_torques) for k, q in grid])
     infos = [dict(s0=s0, kp=k, psi_kg_per_event=q) for k, q in grid]
-    return _sweep_summaries(params, cycles, controllers, infos, "ecms", soc_offsets, bucket_steps, progress,
-                            devices)
+    return sweep(params, cycles, controllers, infos, name="ecms", soc_offsets=soc_offsets, bucket_steps=bucket_steps,
+                 progress=progress, devices=devices)
 
 
-def _sweep_summaries(params, cycles, controllers, infos, name, soc_offsets, bucket_steps, progress, devices=None):
-    """One compiled sweep of stacked ``controllers`` per initial SOC (sharded over ``devices``, see
-    :func:`hevjax.simulate_sweep`); one summary per setting with ``soc_window_ok`` and
-    ``final_soc_ok`` (see :func:`calibrate_ecms`)."""
+def sweep(params, cycles: list, controllers, infos: list | None = None, *, name: str = "",
+          soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 600, progress=None, devices=None) -> list[dict]:
+    """Summaries of many settings of one strategy on ``cycles`` (the sweeps of the study's calibrations).
+
+    ``controllers``: a list of controllers of one kind (stacked here, see :func:`hevjax.stack_controllers`)
+    or a stacked controller (leading sweep axis on every array leaf). One compiled sweep per initial
+    SOC: the vehicle's, then each of ``soc_offsets`` added (the SOC-corrected fuel's runs); sharded
+    over ``devices`` (see :func:`hevjax.simulate_sweep`). ``infos``: one dict per setting, merged into
+    its summary (default: empty). ``progress(run, runs)`` after each initial SOC. Returns one
+    :func:`summarize_runs` dict per setting with ``soc_window_ok`` (no cycle within
+    ``SOC_BOUND_MARGIN`` of a bound of the SOC window) and ``final_soc_ok`` (every final SOC >= 0.40)."""
+    if isinstance(controllers, (list, tuple)):
+        if not controllers:
+            raise ValueError("sweep: no controllers; allowed: a non-empty list or a stacked controller")
+        controllers = stack_controllers(list(controllers))
+    n = leading_size(controllers)
+    infos = [{} for _ in range(n)] if infos is None else list(infos)
+    if len(infos) != n:
+        raise ValueError(f"sweep: {len(infos)} infos for {n} settings; allowed: one info dict per setting")
     x0 = float(params.soc_initial)
     runs = []
     for r, soc in enumerate([x0, *(x0 + o for o in soc_offsets)]):
@@ -420,5 +436,5 @@ def calibrate_sdp(params, cycles: list, alphas, betas, *, spec=None, model=None,
     controllers = stack_controllers([SDP(map=m) for m in maps])
     infos = [dict(alpha=a, beta_kg_per_event=b, map_iterations=int(m.iterations), map_result=int(m.result),
                   map_solve_s=info["solve_s"] / len(maps)) for (a, b), m in zip(grid, maps)]
-    return _sweep_summaries(params, cycles, controllers, infos, "sdp", soc_offsets, bucket_steps,
-                            None if progress is None else (lambda r, n: progress("simulation", r, n)), devices)
+    return sweep(params, cycles, controllers, infos, name="sdp", soc_offsets=soc_offsets, bucket_steps=bucket_steps,
+                 progress=None if progress is None else (lambda r, n: progress("simulation", r, n)), devices=devices)

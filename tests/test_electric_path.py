@@ -14,7 +14,7 @@ import pytest
 import hevjax
 import hevjax.dp
 from hevjax import Demand, PowertrainState
-from hevjax._optimal import _dp_model, dp_controls
+from hevjax._optimal import vehicle_dp_model, dp_controls
 from hevjax._interp import interp1d
 from hevjax._powertrain import battery_current, open_circuit_voltage
 
@@ -86,7 +86,7 @@ def test_exact_demand_torque_picked_when_cheapest(params, strategy):
 def test_dp_picks_the_exact_demand_torque_on_a_one_step_problem(params):
     n = 41
     demand, exact = _between_grid_torques(params, n)
-    model = _dp_model(params, n)
+    model = vehicle_dp_model(params, n)
     lo = params.battery.soc_min
     sol = hevjax.dp.dp_solve(model, (jnp.linspace(lo, lo + 0.02, 5),), dp_controls(n),
                              jax_tree_stack([demand]), (lo[None] - 1e-9, lo[None] + 1e-9), lo[None])

@@ -127,6 +127,35 @@ def test_executable_is_kept_and_loaded_instead_of_compiled(params, short_batch, 
     _same(first, program(params, heuristic, short_batch, socs))
 
 
+def test_executable_from_jax_cache_is_not_kept(params, short_batch, tmp_path, monkeypatch):
+    """An executable JAX loaded from its persistent cache is not serialised again (XLA:CPU can lose
+    kernels that way: "Function ... not found" when it is loaded); JAX's cached one serves instead."""
+    from conftest import restore_session_compilation_cache
+
+    monkeypatch.setattr(_programs, "_memory", collections.OrderedDict())
+    folder = hevjax.enable_compilation_cache(tmp_path / "xla")
+    try:
+        _check_jax_cache_hit_not_kept(params, short_batch, tmp_path / "xla" / "hevjax-traces", folder)
+    finally:
+        restore_session_compilation_cache()
+
+
+def _check_jax_cache_hit_not_kept(params, short_batch, traces, folder):
+    program = _programs.cached_program(_simulate_initial_soc.__wrapped__)
+    heuristic = hevjax.Heuristic.from_config()
+    socs = np.array([0.5, 0.45])
+    first = program(params, heuristic, short_batch, socs)
+    (exe,) = traces.glob("*.exe")  # compiled here: kept
+    exe.unlink()
+    _forget()
+    hits = []
+    jax.monitoring.register_event_listener(lambda e, *a, **k: hits.append(e) if "cache_hits" in e else None)
+    _same(first, program(params, heuristic, short_batch, socs))
+    assert hits and not list(traces.glob("*.exe")), (folder, hits)
+    _forget()
+    _same(first, program(params, heuristic, short_batch, socs))
+
+
 def test_damaged_executable_is_compiled_again(folder):
     g = _programs.cached_program(lambda d, x: {"y": d["w"] * x})
     out = g({"w": jnp.asarray(2.0)}, jnp.arange(3.0))

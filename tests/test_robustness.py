@@ -265,7 +265,7 @@ def no_work(monkeypatch):
 
     for mod, name in (("hevjax._study", "build_strategy"), ("hevjax._study", "run_strategy"),
                       ("hevjax._study", "calibrate_ecms"), ("hevjax._sdp", "sdp_solve"),
-                      ("hevjax._reproduce", "reproduce")):
+                      ("hevjax.study", "reproduce")):
         monkeypatch.setattr(f"{mod}.{name}", forbidden)
 
 
