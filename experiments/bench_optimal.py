@@ -3,7 +3,7 @@
 Times, compilation apart: PMP on all of random100, DP on WLTC class 3b
 (401 SOC points, 43 controls, 1800 steps) with each boundary method, DP on all of
 random100, and a plain NumPy DP of the same problem on WLTC class 3b
-(``experiments/numpy_heuristic.py``) in the same run, with the JAX/NumPy ratios.
+(``tests/numpy_model.py``) in the same run, with the JAX/NumPy ratios.
 ``--profile`` adds where the DP's time goes: backward against forward pass, the
 DP machinery alone (a trivial model on the same grid) against the vehicle model,
 and one step at a time against blocks of steps. Prints the PMP and DP fuel on
@@ -26,8 +26,9 @@ import numpy as np  # noqa: E402
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from numpy_heuristic import NumpyModel, dp_cycle  # noqa: E402
+# the plain-NumPy transcription of the model lives with the tests that check against it
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
+from numpy_model import NumpyModel, dp_cycle  # noqa: E402
 
 
 def _timed(fn):

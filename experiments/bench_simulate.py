@@ -3,7 +3,7 @@
 Reports compile time apart from run time (``jax.block_until_ready``, best of
 ``--repeat`` runs), throughput in cycle-steps/s and candidate evaluations/s, and
 the ratio to a plain NumPy per-step loop of the same heuristic
-(``experiments/numpy_heuristic.py``) timed in the same run.
+(``tests/numpy_model.py``) timed in the same run.
 
 Thermal runs as one padded batch; the heuristic and ECMS run through
 ``hevjax.simulate_cycles``, which is what ``hevjax compare`` does. They are timed twice,
@@ -31,8 +31,9 @@ import numpy as np  # noqa: E402
 
 import hevjax  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from numpy_heuristic import NumpyModel, heuristic_cycle, optimal_line, thermal_cycle  # noqa: E402
+# the plain-NumPy transcription of the model lives with the tests that check against it
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
+from numpy_model import NumpyModel, heuristic_cycle, optimal_line, thermal_cycle  # noqa: E402
 
 
 def _time(fn, repeat):

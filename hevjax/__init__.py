@@ -34,7 +34,7 @@ from ._config import (
     load_strategy_config,
     plausibility_errors,
 )
-from ._control import AbstractController, EngineConstraint, Heuristic, Thermal, least_unmet
+from ._control import AbstractController, EngineConstraint, Heuristic, Thermal, enforce, least_unmet
 from ._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
 from ._optimal import (
     ECMS,

@@ -37,6 +37,7 @@ three per judged setting, for the SOC correction).
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import time
 
@@ -148,11 +149,13 @@ class Relaxation(eqx.Module):
     """A calibration problem's relaxed strategy: ``z`` (the optimisation vector, coordinates of
     order one) -> the exact controller, and the relaxed rollout of one cycle at temperature ``tau``."""
 
+    @abc.abstractmethod
     def controller(self, z):
-        raise NotImplementedError
+        """The exact controller with the parameters ``z``."""
 
+    @abc.abstractmethod
     def rollout(self, params, z, speed, slope, n_steps, soc0, tau) -> RelaxedTotals:
-        raise NotImplementedError
+        """The relaxed run of one cycle (``speed``, ``slope`` padded; ``n_steps`` valid) from ``soc0``."""
 
 
 class ECMSRelaxation(Relaxation):

@@ -25,7 +25,6 @@ def _enable_x64():
 
 
 def _run_strategies(args, names, default_cycles):
-    from ._cycles import load_cycles
     from ._params import load_vehicle
     from ._study import add_gains, build_strategy, run_strategy
 
@@ -183,9 +182,32 @@ def _positive(value, flag):
     return value
 
 
-def _calibrate(args) -> int:
-    from ._cycles import load_cycles
+def _emit(args, payload: dict, columns, rows) -> None:
+    """The commands' one output path: ``payload`` as JSON to ``--json`` (``-``: standard output, and
+    no table), and ``rows`` (dicts) as a table of ``columns`` on standard output: ``(heading, key,
+    width, spec)`` with spec a format spec, or ``"yes"`` for a yes/no flag."""
     from ._io import write_json
+
+    if args.json:
+        write_json(args.json, payload)
+    if args.json == "-":
+        return
+    print(" ".join(f"{heading:>{width}s}" for heading, _, width, _ in columns))
+    for row in rows:
+        print(" ".join(f"{('yes' if row[key] else 'no'):>{width}s}" if spec == "yes"
+                       else format(row[key], f"{width}{spec}") for _, key, width, spec in columns))
+
+
+# the figures of a calibration sweep's row (hevjax.sweep), shared by the calibrate commands
+FUEL_COLUMNS = (("l/100km", "fuel_l_per_100km", 8, ".3f"), ("corrected", "fuel_l_per_100km_corrected", 9, ".3f"),
+                ("events/min", "engine_events_per_min", 10, ".2f"))
+SOC_COLUMNS = (("final SOC", "final_soc_mean", 9, ".3f"), ("min final", "final_soc_min", 9, ".3f"),
+               ("SOC min", "soc_min", 7, ".3f"), ("SOC max", "soc_max", 7, ".3f"))
+CONSTRAINT_COLUMNS = (("window", "soc_window_ok", 6, "yes"), ("final>=0.4", "final_soc_ok", 10, "yes"))
+GRADIENT_COLUMNS = (("evals", "strategy_evaluations", 5, "d"), ("wall s", "wall_s", 6, ".1f"))
+
+
+def _calibrate(args) -> int:
     from ._params import load_vehicle
     from ._study import calibrate_ecms
 
@@ -206,24 +228,14 @@ def _calibrate(args) -> int:
         "s0 from PMP on the reference cycles unless --s0 ...")
     results = calibrate_ecms(params, cycles, kps, psis, s0=args.s0,
                              progress=lambda r, n: log(f"  sweep from initial SOC {r}/{n} done"))
-    if args.json:
-        write_json(args.json, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
-                                   settings=results))
-    if args.json != "-":
-        print(f"{'kp':>6s} {'psi':>8s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} {'final SOC':>9s} "
-              f"{'min final':>9s} {'SOC min':>7s} {'SOC max':>7s} {'window':>6s} {'final>=0.4':>10s}")
-        for r in results:
-            print(f"{r['kp']:6.3g} {r['psi_kg_per_event']:8.2g} {r['fuel_l_per_100km']:8.3f} "
-                  f"{r['fuel_l_per_100km_corrected']:9.3f} {r['engine_events_per_min']:10.2f} "
-                  f"{r['final_soc_mean']:9.3f} {r['final_soc_min']:9.3f} {r['soc_min']:7.3f} {r['soc_max']:7.3f} "
-                  f"{'yes' if r['soc_window_ok'] else 'no':>6s} {'yes' if r['final_soc_ok'] else 'no':>10s}")
+    _emit(args, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles), settings=results),
+          (("kp", "kp", 6, ".3g"), ("psi", "psi_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
+          + CONSTRAINT_COLUMNS, results)
     return 0
 
 
 def _calibrate_gradient(args, log) -> int:
     from ._calibrate import calibrate_ecms_gradient
-    from ._cycles import load_cycles
-    from ._io import write_json
     from ._params import load_vehicle
 
     kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
@@ -244,24 +256,15 @@ def _calibrate_gradient(args, log) -> int:
                exact_evaluations=r.exact_evaluations,
                strategy_evaluations=r.strategy_evaluations, restorations=r.restorations,
                wall_s=r.wall_s, compile_s=r.compile_s, history=r.history, exact=e)
-    if args.json:
-        write_json(args.json, out)
-    if args.json != "-":
-        print(f"{'s0':>7s} {'kp':>6s} {'psi':>8s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} "
-              f"{'min final':>9s} {'SOC min':>7s} {'SOC max':>7s} {'window':>6s} {'final>=0.4':>10s} {'evals':>5s} "
-              f"{'wall s':>6s}")
-        print(f"{r.s0:7.4f} {r.kp:6.3f} {r.psi:8.2g} {e['fuel_l_per_100km']:8.3f} {e['fuel_l_per_100km_corrected']:9.3f} "
-              f"{e['engine_events_per_min']:10.2f} {e['final_soc_min']:9.3f} {e['soc_min']:7.3f} {e['soc_max']:7.3f} "
-              f"{'yes' if e['soc_window_ok'] else 'no':>6s} {'yes' if e['final_soc_ok'] else 'no':>10s} "
-              f"{out['strategy_evaluations']:5d} {r.wall_s:6.1f}")
+    row = dict(e, s0=r.s0, kp=r.kp, psi=r.psi, strategy_evaluations=r.strategy_evaluations, wall_s=r.wall_s)
+    _emit(args, out, (("s0", "s0", 7, ".4f"), ("kp", "kp", 6, ".3f"), ("psi", "psi", 8, ".2g")) + FUEL_COLUMNS
+          + SOC_COLUMNS[1:] + CONSTRAINT_COLUMNS + GRADIENT_COLUMNS, [row])
     return 0
 
 
 def _calibrate_heuristic(args) -> int:
     from ._calibrate import calibrate_heuristic_gradient
     from ._control import Heuristic
-    from ._cycles import load_cycles
-    from ._io import write_json
     from ._params import load_vehicle
 
     log = _log(args)
@@ -283,23 +286,16 @@ def _calibrate_heuristic(args) -> int:
                runs_per_gradient=r.runs_per_gradient, exact_evaluations=r.exact_evaluations,
                strategy_evaluations=r.strategy_evaluations, restorations=r.restorations, wall_s=r.wall_s,
                compile_s=r.compile_s, history=r.history, exact=e)
-    if args.json:
-        write_json(args.json, out)
-    if args.json != "-":
-        p = r.parameters
-        print(f"{'soc_low':>7s} {'soc_high':>8s} {'P_min kW':>8s} {'a_max':>5s} {'l/100km':>8s} {'corrected':>9s} "
-              f"{'events/min':>10s} {'window':>6s} {'final>=0.4':>10s} {'evals':>5s} {'wall s':>6s}")
-        print(f"{p['soc_low']:7.4f} {p['soc_high']:8.4f} {p['engine_min_power'] / 1e3:8.3f} "
-              f"{p['acceleration_max']:5.2f} {e['fuel_l_per_100km']:8.3f} {e['fuel_l_per_100km_corrected']:9.3f} "
-              f"{e['engine_events_per_min']:10.2f} {'yes' if e['soc_window_ok'] else 'no':>6s} "
-              f"{'yes' if e['final_soc_ok'] else 'no':>10s} {r.strategy_evaluations:5d} {r.wall_s:6.1f}")
+    row = dict(e, **r.parameters, engine_min_power_kw=r.parameters["engine_min_power"] / 1e3,
+               strategy_evaluations=r.strategy_evaluations, wall_s=r.wall_s)
+    _emit(args, out, (("soc_low", "soc_low", 7, ".4f"), ("soc_high", "soc_high", 8, ".4f"),
+                      ("P_min kW", "engine_min_power_kw", 8, ".3f"), ("a_max", "acceleration_max", 5, ".2f"))
+          + FUEL_COLUMNS + CONSTRAINT_COLUMNS + GRADIENT_COLUMNS, [row])
     return 0
 
 
 def _calibrate_sdp(args) -> int:
     from ._config import load_strategy_config
-    from ._cycles import load_cycles
-    from ._io import write_json
     from ._params import load_vehicle
     from ._study import calibrate_sdp
 
@@ -313,17 +309,9 @@ def _calibrate_sdp(args) -> int:
         f"then one sweep on {len(cycles)} cycle(s) ...")
     results = calibrate_sdp(params, cycles, alphas, betas, spec=spec,
                             progress=lambda what, i, n: log(f"  {what} {i}/{n} done"))
-    if args.json:
-        write_json(args.json, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
-                                   settings=results))
-    if args.json != "-":
-        print(f"{'alpha':>6s} {'beta':>8s} {'l/100km':>8s} {'corrected':>9s} {'events/min':>10s} {'final SOC':>9s} "
-              f"{'min final':>9s} {'SOC min':>7s} {'SOC max':>7s} {'window':>6s} {'final>=0.4':>10s}")
-        for r in results:
-            print(f"{r['alpha']:6.3g} {r['beta_kg_per_event']:8.2g} {r['fuel_l_per_100km']:8.3f} "
-                  f"{r['fuel_l_per_100km_corrected']:9.3f} {r['engine_events_per_min']:10.2f} "
-                  f"{r['final_soc_mean']:9.3f} {r['final_soc_min']:9.3f} {r['soc_min']:7.3f} {r['soc_max']:7.3f} "
-                  f"{'yes' if r['soc_window_ok'] else 'no':>6s} {'yes' if r['final_soc_ok'] else 'no':>10s}")
+    _emit(args, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles), settings=results),
+          (("alpha", "alpha", 6, ".3g"), ("beta", "beta_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
+          + CONSTRAINT_COLUMNS, results)
     return 0
 
 

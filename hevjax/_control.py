@@ -29,6 +29,7 @@ SDP) override it to re-optimise within the constraint.
 from __future__ import annotations
 
 import abc
+import typing
 
 import equinox as eqx
 import jax
@@ -187,53 +188,59 @@ def constrained_minimum(params, state, demand, n_torques, score, constraint: Eng
                     result=jax.tree_util.tree_map(lambda a: a[i], r))
 
 
-def enforce(params, state, demand, control: Control, constraint: EngineConstraint, n_torques: int = 20) -> Control:
-    """``control`` if it satisfies ``constraint``; otherwise the constraint's nearest control
-    (engine forced on: the wanted torque if the engine was on, else the torque that meets the
-    demand with the engine alone; capped), if admissible, else the admissible candidate nearest
-    to it within the constraint (any admissible one if none). A :class:`Decision` when ``control``
-    is one (the result of whichever control it returns), else a plain :class:`Control`."""
+def enforce(params, state, demand, control: Control, constraint: EngineConstraint | None, n_torques: int = 20, *,
+            keep: bool = True) -> Control:
+    """``control`` made to satisfy ``constraint`` (``None``: no constraint) and be admissible.
+
+    ``keep`` (static, the on-line strategies): ``control`` itself where ``constraint`` allows it;
+    else the constraint's nearest control (engine forced on: the wanted torque if the engine was
+    on, else the torque that meets the demand with the engine alone; capped), if admissible at
+    the actual state, else the admissible candidate of :func:`hevjax.engine_candidates`
+    (``n_torques``) nearest to it within the constraint (same engine state first; the least unmet
+    demand if nothing is admissible). A :class:`Decision` when ``control`` is one (the result of
+    whichever control it returns), else a plain :class:`Control`. ``keep=False`` (the
+    map-reading controllers, :class:`hevjax.SDP` and the MLP policy): ``control`` is a wish, always
+    passed through the fallback, and a plain :class:`Control` comes back."""
+    if constraint is None:
+        if keep:
+            return control
+        constraint = EngineConstraint.free()
     on = jnp.where(constraint.force == FREE, control.engine_on, constraint.force == ON)
     torque = jnp.where(control.engine_on, control.engine_torque, engine_torque_for_demand(params, demand))
     torque = jnp.where(on, jnp.minimum(torque, constraint.torque_cap), 0.0)
     table = candidate_table(params, demand, n_torques)
     target = Control(engine_on=on, engine_torque=torque)
-    target = Decision(engine_on=on, engine_torque=torque, result=step(params, state, target, demand))
-    target_ok = admissible(target.result.status, on & (torque >= table.controls.engine_torque[n_torques]),
-                           table.impossible)
+    result = step(params, state, target, demand)
+    if keep:
+        target = Decision(engine_on=on, engine_torque=torque, result=result)
+    target_ok = admissible(result.status, on & (torque >= table.controls.engine_torque[n_torques]), table.impossible)
 
     def distance(r, c):
         return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
 
     nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint, table)
     fixed = _choose(target_ok, target, nearest)
-    return _choose(constraint.allows(control.engine_on, control.engine_torque), control, fixed)
-
-
-def feasible_control(params, state, demand, wanted: Control, constraint: EngineConstraint, n_torques: int) -> Control:
-    """The feasibility fallback of the map-reading controllers (:class:`hevjax.SDP`, the MLP policy):
-    the constraint applied to ``wanted`` (engine forced on without a wanted torque: the torque
-    that meets the demand with the engine alone; capped), if admissible at the actual state;
-    else the admissible candidate of :func:`hevjax.engine_candidates` (``n_torques``) nearest to
-    it within the constraint (same engine state first; the least unmet demand if nothing is admissible)."""
-    on = jnp.where(constraint.force == FREE, wanted.engine_on, constraint.force == ON)
-    torque = jnp.where(on, jnp.minimum(jnp.where(wanted.engine_on, wanted.engine_torque,
-                                                 engine_torque_for_demand(params, demand)),
-                                       constraint.torque_cap), 0.0)
-    target = Control(engine_on=on, engine_torque=torque)
-    table = candidate_table(params, demand, n_torques)
-    target_ok = admissible(step(params, state, target, demand).status,
-                           on & (torque >= table.controls.engine_torque[n_torques]), table.impossible)
-
-    def distance(r, c):
-        return jnp.abs(c.engine_torque - torque) + 1e6 * (c.engine_on != on)
-
-    nearest = constrained_minimum(params, state, demand, n_torques, distance, constraint, table)
-    return _choose(target_ok, target, nearest)
+    return _choose(constraint.allows(control.engine_on, control.engine_torque), control, fixed) if keep else fixed
 
 
 class AbstractController(eqx.Module):
-    """Base class of the on-line strategies."""
+    """Base class of the on-line strategies: implement :meth:`step_constrained` (and ``init``,
+    ``prepare``, ``step_table``, ``rule_counts`` where needed); :meth:`step` is final.
+
+    A strategy written against the older interface, which overrides ``step`` alone, keeps
+    working: its ``step_constrained`` is its ``step`` with the constraint applied by
+    :func:`enforce` (what the base class did before)."""
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "step" in cls.__dict__ and getattr(cls.step_constrained, "__isabstractmethod__", False):
+            own_step = cls.__dict__["step"]
+
+            def step_constrained(self, params, state, controller_state, demand, constraint):
+                control, controller_state = own_step(self, params, state, controller_state, demand)
+                return enforce(params, state, demand, control, constraint), controller_state
+
+            cls.step_constrained = step_constrained
 
     def prepare(self, params: VehicleParams) -> VehicleParams:
         return params
@@ -247,14 +254,17 @@ class AbstractController(eqx.Module):
         return None
 
     @abc.abstractmethod
-    def step(self, params: VehicleParams, state: PowertrainState, controller_state, demand: Demand):
+    def step_constrained(self, params: VehicleParams, state: PowertrainState, controller_state, demand: Demand,
+                         constraint: EngineConstraint | None):
+        """``(control, next controller state)`` under the driveability ``constraint`` (``None``: none;
+        see the module docstring): the one method a strategy implements (:func:`enforce` applies a
+        constraint to a control chosen without it)."""
         raise NotImplementedError
 
-    def step_constrained(self, params: VehicleParams, state: PowertrainState, controller_state, demand: Demand,
-                         constraint: EngineConstraint):
-        """:meth:`step` under driveability constraints (see the module docstring)."""
-        control, controller_state = self.step(params, state, controller_state, demand)
-        return enforce(params, state, demand, control, constraint), controller_state
+    @typing.final
+    def step(self, params: VehicleParams, state: PowertrainState, controller_state, demand: Demand):
+        """``(control, next controller state)`` without a constraint: :meth:`step_constrained` with ``None``."""
+        return self.step_constrained(params, state, controller_state, demand, None)
 
     def rule_counts(self, controller_state) -> dict:
         """Counters of driveability rules in ``controller_state`` (name -> int32 scalar); none here."""
@@ -271,9 +281,10 @@ class Thermal(AbstractController):
     def prepare(self, params: VehicleParams) -> VehicleParams:
         return params.without_motor()
 
-    def step(self, params, state, controller_state, demand):
+    def step_constrained(self, params, state, controller_state, demand, constraint):
         torque = engine_torque_for_demand(params, demand)
-        return Control(engine_on=jnp.ones((), bool), engine_torque=torque), controller_state
+        control = Control(engine_on=jnp.ones((), bool), engine_torque=torque)
+        return enforce(params, state, demand, control, constraint), controller_state
 
 
 def _f(x):
@@ -365,7 +376,12 @@ class Heuristic(AbstractController):
     def step_table(self, params, demand):
         return self.rule_table(params, demand, _optimal_line(params))
 
-    def step(self, params, state, controller_state, demand):
+    def step_constrained(self, params, state, controller_state, demand, constraint):
+        decision, controller_state = self._decide(params, state, controller_state, demand)
+        return enforce(params, state, demand, decision, constraint), controller_state
+
+    def _decide(self, params, state, controller_state, demand):
+        """The rule's decision without a constraint (a :class:`Decision`, the chosen candidate's step with it)."""
         charging, optimal_line = controller_state
         table = demand.candidates
         if not (isinstance(table, RuleTable) and table.grid.n_torques == self.candidates):

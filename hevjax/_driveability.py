@@ -72,9 +72,6 @@ class _Rule(AbstractController):
     def step_table(self, params, demand):
         return self.inner.step_table(params, demand)
 
-    def step(self, params, state, controller_state, demand):
-        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
-
     def rule_counts(self, controller_state):
         inner_state, own = controller_state[0], controller_state[-1]
         return {**self.inner.rule_counts(inner_state), **own}
@@ -97,6 +94,7 @@ class MinimumDwell(_Rule):
                 _counts(self.COUNTERS, [0] * len(self.COUNTERS)))
 
     def step_constrained(self, params, state, controller_state, demand, constraint):
+        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
         inner_state, since, counts = controller_state
         within = since < self.min_dwell
         steep = demand.acceleration <= -self.steep_deceleration
@@ -150,6 +148,7 @@ class NoiseRules(_Rule):
         return lo + w * (hi - lo)
 
     def step_constrained(self, params, state, controller_state, demand, constraint):
+        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
         inner_state, counts = controller_state
         v = demand.speed
         soc = _soc_near_bound(params, state, self.soc_margin)
@@ -182,6 +181,7 @@ class HighSpeedRule(_Rule):
         return (self.inner.init(params), jnp.zeros((), bool), _counts(self.COUNTERS, [0]))
 
     def step_constrained(self, params, state, controller_state, demand, constraint):
+        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
         inner_state, active, counts = controller_state
         v = demand.speed
         active = (v > self.on_above) | (active & (v >= self.release_below))
@@ -203,6 +203,7 @@ class DecelerationRule(_Rule):
         return (self.inner.init(params), jnp.zeros((), params.soc_target.dtype), _counts(self.COUNTERS, [0]))
 
     def step_constrained(self, params, state, controller_state, demand, constraint):
+        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
         inner_state, negative_for, counts = controller_state
         negative = wheel_demand(params, demand)[0] < 0
         fire = negative & (negative_for >= self.after)

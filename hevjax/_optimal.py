@@ -33,7 +33,14 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._programs import cached_program
-from ._control import AbstractController, EngineConstraint, admissible, constrained_minimum, demand_impossible
+from ._control import (
+    AbstractController,
+    EngineConstraint,
+    admissible,
+    constrained_minimum,
+    demand_impossible,
+    enforce,
+)
 from ._dp import SplitModel, Strict, UniformGrid, boundary_method, dp_solve
 from ._powertrain import (
     CandidateTable,
@@ -45,7 +52,6 @@ from ._powertrain import (
     engine_candidates,
     open_circuit_voltage,
     soc_derivative_current,
-    step,
 )
 from ._packing import pack_cycles
 from ._simulate import bucket_threads, length_buckets, map_buckets, simulate_per_cycle
@@ -85,9 +91,6 @@ class PMP(AbstractController):
     def step_table(self, params, demand):
         return CandidateTable.build(params, demand, self.n_torques)
 
-    def step(self, params, state, controller_state, demand):
-        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
-
     def step_constrained(self, params, state, controller_state, demand, constraint):
         n = self.n_torques
 
@@ -113,10 +116,11 @@ class Replay(AbstractController):
     def init(self, params):
         return jnp.zeros((), jnp.int32)
 
-    def step(self, params, state, k, demand):
+    def step_constrained(self, params, state, k, demand, constraint):
         controls = engine_candidates(params, demand, self.n_torques)
         i = jnp.clip(self.choice[k], 0, candidate_count(self.n_torques) - 1)
-        return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), k + 1
+        control = Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
+        return enforce(params, state, demand, control, constraint), k + 1
 
 
 def equivalence_factor(params, costate):
@@ -337,9 +341,6 @@ class ECMS(AbstractController):
 
     def step_table(self, params, demand):
         return CandidateTable.build(params, demand, self.n_torques)
-
-    def step(self, params, state, controller_state, demand):
-        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
 
     def equivalent_fuel(self, params, soc, engine_on, results, controls):
         """H (kg) of every candidate at SOC ``soc`` with the engine in state ``engine_on``.

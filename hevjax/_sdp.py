@@ -46,7 +46,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._cache import cache_dir  # noqa: F401 -- where solved maps are cached (re-exported)
 from ._artefact import (BOOL, FLOAT, INT, STR, ArtefactError, CacheWarning, Field, increasing, load_npz, one_of,
                         save_npz, warn_invalid_cache, within)
-from ._control import AbstractController, EngineConstraint, admissible, feasible_control
+from ._control import AbstractController, admissible, enforce
 from ._limits import check_memory, sdp_memory_bytes
 from ._markov import DriverModel
 from ._optimal import _UNMET
@@ -656,11 +656,8 @@ class SDP(AbstractController):
         wanted = Control(engine_on=engine_on, engine_torque=torque)
         return wanted
 
-    def step(self, params, state, controller_state, demand):
-        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
-
     def step_constrained(self, params, state, controller_state, demand, constraint):
         """The map's control (the constraint applied to it), or the admissible candidate nearest
         to it within the constraint (see the class docstring)."""
-        return feasible_control(params, state, demand, self.map_control(state, demand), constraint,
-                                self.map.n_torques), controller_state
+        return enforce(params, state, demand, self.map_control(state, demand), constraint, self.map.n_torques,
+                       keep=False), controller_state

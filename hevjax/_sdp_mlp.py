@@ -43,7 +43,7 @@ from jaxtyping import Array, Float
 
 from ._artefact import (FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_arrays, load_npz, one_of, save_npz,
                         warn_invalid_cache, within)
-from ._control import AbstractController, EngineConstraint, feasible_control
+from ._control import AbstractController, enforce
 from ._powertrain import Control, engine_max_torque, engine_speed, grid_demand, wheel_demand
 from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint
 
@@ -190,7 +190,7 @@ class SDPMLP(AbstractController):
     """On-line SDP from the MLP policy: the network at the current state ``(x_k, v_k, a_k, e_k)``
     gives the engine state (on when the logit is ``>= 0``) and the torque (clipped to
     ``[0, full-load torque]`` at the step's engine speed); the feasibility fallback and the
-    driveability constraints are those of :class:`hevjax.SDP` (:func:`feasible_control`)."""
+    driveability constraints are those of :class:`hevjax.SDP` (:func:`hevjax._control.enforce`, ``keep=False``)."""
 
     policy: SDPPolicy
 
@@ -204,14 +204,11 @@ class SDPMLP(AbstractController):
         torque = jnp.where(engine_on, jnp.clip(torque, 0.0, t_max), 0.0)
         return Control(engine_on=engine_on, engine_torque=torque.astype(jnp.result_type(t_max)))
 
-    def step(self, params, state, controller_state, demand):
-        return self.step_constrained(params, state, controller_state, demand, EngineConstraint.free())
-
     def step_constrained(self, params, state, controller_state, demand, constraint):
         """The network's control (the constraint applied to it), or the admissible candidate
-        nearest to it within the constraint (see :func:`feasible_control`)."""
+        nearest to it within the constraint (see :func:`hevjax._control.enforce`, ``keep=False``)."""
         wanted = self.policy_control(params, state, demand)
-        return feasible_control(params, state, demand, wanted, constraint, self.policy.n_torques), controller_state
+        return enforce(params, state, demand, wanted, constraint, self.policy.n_torques, keep=False), controller_state
 
 
 # ---------------------------------------------------------------------------------------------

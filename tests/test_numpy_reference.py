@@ -1,4 +1,4 @@
-"""The JAX model against an independent plain-NumPy transcription (experiments/numpy_heuristic.py)."""
+"""The JAX model against an independent plain-NumPy transcription (tests/numpy_model.py)."""
 
 import pathlib
 import sys
@@ -8,8 +8,8 @@ import pytest
 
 import hevjax
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
-from numpy_heuristic import NumpyModel, heuristic_cycle, thermal_cycle  # noqa: E402
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from numpy_model import NumpyModel, heuristic_cycle, thermal_cycle  # noqa: E402
 
 
 @pytest.fixture(scope="module")
