@@ -237,6 +237,7 @@ def engine_speed(params: VehicleParams, wheel_speed, gear):
     the differential, idle speed at least."""
     t = params.transmission
     gi = jnp.clip(gear - 1, 0, t.gear_ratios.shape[0] - 1)
+    # the gear's ratio, then the differential's (not gear_ratio's product): the same rounding as the rules read
     return jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
 
 

@@ -22,7 +22,22 @@ from ._calibration import (
     smallest_meeting_soc as smallest_meeting_soc,
     smallest_within_events as smallest_within_events,
 )
-from ._figures import sweep_panels as sweep_panels
-from ._pipeline import reproduce as reproduce
-from ._tables import Table as Table, strategy_row as strategy_row, write_tables as write_tables
-from . import _figures as figures, _tables as tables  # noqa: E402  (hevjax.study.figures.*, .tables.*)
+
+# the rest on first use: the command line reads the grids at start-up, and needs no more of the study
+_LAZY = {"reproduce": ("_pipeline", "reproduce"), "sweep_panels": ("_figures", "sweep_panels"),
+         "Table": ("_tables", "Table"), "strategy_row": ("_tables", "strategy_row"),
+         "write_tables": ("_tables", "write_tables"), "figures": ("_figures", None), "tables": ("_tables", None)}
+
+
+def __getattr__(name):
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    module, attr = _LAZY[name]
+    found = importlib.import_module(f"{__name__}.{module}")
+    return found if attr is None else getattr(found, attr)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
