@@ -95,11 +95,11 @@ def main():
     if not args.skip_pmp:
         _, first = _timed(lambda: hevjax.pmp_solve(params, r100))
         pmp, run = _timed(lambda: hevjax.pmp_solve(params, r100))
-        out.update(pmp_random100_first_s=first, pmp_random100_s=run, pmp_reachable=int(pmp["reachable"].sum()),
-                   pmp_converged=int(pmp["converged"].sum()))
-        fuel, dist, soc = _pmp_fuel(params, r100, pmp["costate"])
+        out.update(pmp_random100_first_s=first, pmp_random100_s=run, pmp_reachable=int(pmp.reachable.sum()),
+                   pmp_converged=int(pmp.converged.sum()))
+        fuel, dist, soc = _pmp_fuel(params, r100, pmp.costate)
         out.update(pmp_random100_l100=float(hevjax.fuel_l_per_100km(params, fuel.sum(), dist.sum())),
-                   pmp_max_soc_error_reachable=float(np.abs(soc - 0.5)[pmp["reachable"]].max()))
+                   pmp_max_soc_error_reachable=float(np.abs(soc - 0.5)[pmp.reachable].max()))
 
     model = NumpyModel(params)
     np_fuel, np_run = _timed(lambda: dp_cycle(model, wltc[0].speed))
@@ -107,7 +107,7 @@ def main():
     np_run = min(np_run, np_run2)
     out.update(numpy_dp_wltc_s=np_run, numpy_dp_wltc_fuel_kg=np_fuel)
     pw = hevjax.pmp_solve(params, wltc)
-    fw, dw, sw = _pmp_fuel(params, wltc, pw["costate"])
+    fw, dw, sw = _pmp_fuel(params, wltc, pw.costate)
     out.update(pmp_wltc_fuel_kg=float(fw[0]), pmp_wltc_soc_final=float(sw[0]),
                pmp_wltc_l100=float(hevjax.fuel_l_per_100km(params, fw[0], dw[0])))
     pairs = 1800 * 401 * hevjax.candidate_count(41)
@@ -129,7 +129,7 @@ def main():
         dpr, run = _timed(lambda: hevjax.dp_solve_cycles(params, r100))
         ok = dpr["feasible"]
         if args.skip_pmp:
-            fuel, dist, _ = _pmp_fuel(params, r100, hevjax.pmp_solve(params, r100)["costate"])
+            fuel, dist, _ = _pmp_fuel(params, r100, hevjax.pmp_solve(params, r100).costate)
         out.update(dp_random100_s=run, dp_random100_feasible=int(ok.sum()),
                    dp_random100_refined=int((dpr["soc_points"] > 401).sum()),
                    dp_random100_l100=float(hevjax.fuel_l_per_100km(params, dpr["fuel"][ok].sum(), dist[ok].sum())),

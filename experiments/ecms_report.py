@@ -77,17 +77,17 @@ def main():
     for k in KPS:
         target = 2.0 * np.array([c.duration for c in cycles]) / 60.0
         m = hevjax.match_psi(params, cycles, np.round(target), s0=s0, kp=k)
-        ctrl = hevjax.ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), k), psi=jnp.asarray(m["psi"]))
+        ctrl = hevjax.ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), k), psi=jnp.asarray(m.psi))
         s = hevjax.simulate_cycles(params, ctrl, cycles, per_cycle=True, bucket_steps=1200)
         fuel = float(hevjax.fuel_l_per_100km(params, s.fuel.sum(), s.distance.sum()))
         ev = float(s.engine_events.sum() / (s.duration.sum() / 60))
         matched.append(dict(kp=k, fuel_l_per_100km=fuel, events_per_min=ev, final_soc_mean=float(s.soc_final.mean()),
-                            in_range=int(m["in_range"].sum()), jump=int(m["jump"].sum()),
-                            reachable=int(m["reachable"].sum()), matched=int(m["matched"].sum()),
-                            matched_reachable=int((m["matched"] & m["reachable"]).sum()),
+                            in_range=int(m.in_range.sum()), jump=int(m.jump.sum()),
+                            reachable=int(m.reachable.sum()), matched=int(m.matched.sum()),
+                            matched_reachable=int((m.matched & m.reachable).sum()),
                             jumps=[dict(cycle=cycles[i].name, target=float(np.round(target[i])),
-                                        psi=float(m["jump_psi"][i]), events_either_side=m["jump_events"][i].tolist())
-                                   for i in np.flatnonzero(m["jump"])]))
+                                        psi=float(m.jump_psi[i]), events_either_side=m.jump_events[i].tolist())
+                                   for i in np.flatnonzero(m.jump)]))
     print("| k_p | l/100km (raw) | events/min | final SOC mean | target in range | jump across target | "
           "reachable | matched within 1 event | matched of reachable |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -216,6 +216,13 @@ def load_npz(path: "str | os.PathLike", what: str, format: str, schema: Mapping[
     return arrays
 
 
+def check_fingerprint(subject: str, kind: str, recorded: str, actual: str, remedy: str, noun: str = "") -> None:
+    """``ValueError`` ``"{subject} {kind} fingerprint {recorded}; this {noun}'s is {actual}: {remedy}"``
+    unless ``actual == recorded`` (``noun`` defaults to ``kind``): an artefact made for something else."""
+    if actual != recorded:
+        raise ValueError(f"{subject} {kind} fingerprint {recorded}; this {noun or kind}'s is {actual}: {remedy}")
+
+
 # ---------------------------------------------------------------------------------------------
 # value checks for Field.check: each returns a problem ("... expected ...") or None
 

@@ -75,28 +75,24 @@ def _run_strategies(args, names, default_cycles):
     return params, cycles, {n: results[n] for n in names}
 
 
+# the per-cycle rows of simulate
+CYCLE_COLUMNS = (("cycle", "name", 28, "<"), ("l/100km", "fuel_l_per_100km", 8, ".3f"),
+                 ("corrected", "fuel_l_per_100km_corrected", 9, ".3f"), ("km", "distance_km", 8, ".3f"),
+                 ("s", "duration_s", 6, ".0f"), ("events/min", "engine_events_per_min", 10, ".2f"),
+                 ("final SOC", "soc_final", 9, ".3f"), ("unmet s", "unmet_s", 7, ".0f"))
+
+
 def _simulate(args) -> int:
-    from ._io import write_json
     from ._study import table
 
     _, cycles, results = _run_strategies(args, [args.strategy], "wltc_class3b")
     result = dict(vehicle=str(args.config or "scenic (shipped)"), **results[args.strategy])
-    if args.json:
-        write_json(args.json, result)
-    if args.json != "-":
-        print(f"{'cycle':28s} {'l/100km':>8s} {'corrected':>9s} {'km':>8s} {'s':>6s} {'events/min':>10s} "
-              f"{'final SOC':>9s} {'unmet s':>7s}")
-        for name, r in result["per_cycle"].items():
-            print(f"{name:28s} {_num(r['fuel_l_per_100km'], 8, 3)} {_num(r['fuel_l_per_100km_corrected'], 9, 3)} "
-                  f"{r['distance_km']:8.3f} {r['duration_s']:6.0f} {r['engine_events_per_min']:10.2f} "
-                  f"{r['soc_final']:9.3f} {r['unmet_s']:7.0f}" + ("" if r["feasible"] else "  INFEASIBLE"))
-        print()
-        print(table(results))
+    rows = [dict(r, name=name) for name, r in result["per_cycle"].items()]
+    _emit(args, result, (CYCLE_COLUMNS, rows, lambda r: "" if r["feasible"] else "  INFEASIBLE"), "", table(results))
     return _verdict(args, results)
 
 
 def _compare(args) -> int:
-    from ._io import write_json
     from ._study import strategy_names, table
 
     from ._study import DEFAULT_COMPARE
@@ -105,11 +101,8 @@ def _compare(args) -> int:
     if not names:
         raise ValueError(f"--strategies {args.strategies!r}; allowed: a comma list of {', '.join(strategy_names())}")
     _, cycles, results = _run_strategies(args, names, "random100")
-    if args.json:
-        write_json(args.json, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
-                                   strategies=results))
-    if args.json != "-":
-        print(table(results))
+    _emit(args, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles), strategies=results),
+          table(results))
     return _verdict(args, results)
 
 
@@ -182,20 +175,41 @@ def _positive(value, flag):
     return value
 
 
-def _emit(args, payload: dict, columns, rows) -> None:
+def _emit(args, payload: dict, *blocks) -> None:
     """The commands' one output path: ``payload`` as JSON to ``--json`` (``-``: standard output, and
-    no table), and ``rows`` (dicts) as a table of ``columns`` on standard output: ``(heading, key,
-    width, spec)`` with spec a format spec, or ``"yes"`` for a yes/no flag."""
+    nothing else), then each block on standard output: a text, or ``(columns, rows)`` or
+    ``(columns, rows, suffix)`` for a table of dict rows. A column is ``(heading, key, width, spec)``:
+    ``spec`` a format spec (``None`` values print as ``-``), ``"<"`` for left-aligned text, or
+    ``"yes"`` for a yes/no flag; ``suffix(row)`` is appended to each row's line."""
     from ._io import write_json
 
     if args.json:
         write_json(args.json, payload)
     if args.json == "-":
         return
-    print(" ".join(f"{heading:>{width}s}" for heading, _, width, _ in columns))
-    for row in rows:
-        print(" ".join(f"{('yes' if row[key] else 'no'):>{width}s}" if spec == "yes"
-                       else format(row[key], f"{width}{spec}") for _, key, width, spec in columns))
+    for block in blocks:
+        if isinstance(block, str):
+            print(block)
+            continue
+        columns, rows, suffix = (*block, None)[:3]
+        print(" ".join(f"{heading:{'<' if spec == '<' else '>'}{width}s}" for heading, _, width, spec in columns))
+        for row in rows:
+            print(" ".join(_cell(row[key], width, spec) for _, key, width, spec in columns)
+                  + (suffix(row) if suffix else ""))
+
+
+def _key_lines(values: dict, float_line: str, other_line: str) -> list[str]:
+    """``key value`` lines: ``float_line`` for floats, ``other_line`` for the rest (format strings
+    of ``key`` and ``value``)."""
+    return [(float_line if isinstance(v, float) else other_line).format(key=k, value=v) for k, v in values.items()]
+
+
+def _cell(value, width: int, spec: str) -> str:
+    if spec == "yes":
+        return f"{'yes' if value else 'no':>{width}s}"
+    if spec == "<":
+        return f"{value:<{width}s}"
+    return "-".rjust(width) if value is None else format(value, f"{width}{spec}")
 
 
 # the figures of a calibration sweep's row (hevjax.sweep), shared by the calibrate commands
@@ -316,7 +330,6 @@ def _calibrate_sdp(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from ._io import write_json
     from .study import reproduce
 
     log = _log(args)
@@ -326,15 +339,11 @@ def _reproduce(args) -> int:
     _check_outputs(args, cache=True)
     log(f"hevjax reproduce: the study on random100 -> {args.out} (about 9 minutes on 2 cores)")
     out = reproduce(args.out, progress=log)
-    if args.json:
-        write_json(args.json, out)
-    if args.json != "-":
-        print("SOC-corrected l/100 km, total fuel / total distance (mean of per-cycle figures)")
-        for key, rows in out["tables"].items():
-            fuel = [r for r in rows if "fuel_l_per_100km" in r]
-            if fuel:
-                print(f"table {key.replace('_', '.')}: " + "; ".join(
-                    f"{r['strategy']} {r['fuel_l_per_100km']:.3f} ({r['fuel_l_per_100km_cycle_mean']:.3f})" for r in fuel))
+    lines = [f"table {key.replace('_', '.')}: " + "; ".join(
+        f"{r['strategy']} {r['fuel_l_per_100km']:.3f} ({r['fuel_l_per_100km_cycle_mean']:.3f})" for r in fuel)
+        for key, fuel in ((k, [r for r in rows if "fuel_l_per_100km" in r]) for k, rows in out["tables"].items())
+        if fuel]
+    _emit(args, out, "SOC-corrected l/100 km, total fuel / total distance (mean of per-cycle figures)", *lines)
     return 0
 
 
@@ -350,24 +359,22 @@ def _cycles_list(args) -> int:
     return _print_stats(args, cycles)
 
 
+STATS_COLUMNS = (("name", "name", 28, "<"), ("s", "duration_s", 6, ".0f"), ("km", "distance_km", 8, ".3f"),
+                 ("mean km/h", "mean_speed_kmh", 9, ".1f"), ("max km/h", "max_speed_kmh", 8, ".1f"),
+                 ("stop share", "stop_share", 10, ".3f"))
+
+
 def _print_stats(args, cycles) -> int:
     from ._cycles import cycle_statistics
-    from ._io import write_json
 
     rows = {c.name: cycle_statistics(c) for c in cycles}
-    if args.json:
-        write_json(args.json, rows)
-    if args.json != "-":
-        print(f"{'name':28s} {'s':>6s} {'km':>8s} {'mean km/h':>9s} {'max km/h':>8s} {'stop share':>10s}")
-        for name, r in rows.items():
-            print(f"{name:28s} {r['duration_s']:6.0f} {r['distance_km']:8.3f} {r['mean_speed_kmh']:9.1f} "
-                  f"{r['max_speed_kmh']:8.1f} {r['stop_share']:10.3f}")
+    _emit(args, rows, (STATS_COLUMNS, [dict(r, name=name) for name, r in rows.items()]))
     return 0
 
 
 def _cycles_show(args) -> int:
     from ._cycles import cycle_statistics, load_cycles
-    from ._io import write_atomic_bytes, write_json
+    from ._io import write_atomic_bytes
 
     _check_outputs(args)
     cycles = load_cycles(args.name)
@@ -375,12 +382,7 @@ def _cycles_show(args) -> int:
         return _print_stats(args, cycles)
     cycle = cycles[0]
     stats = cycle_statistics(cycle)
-    if args.json:
-        write_json(args.json, {cycle.name: stats})
-    if args.json != "-":
-        print(cycle.name)
-        for key, value in stats.items():
-            print(f"  {key:24s} {value:.4g}" if isinstance(value, float) else f"  {key:24s} {value}")
+    _emit(args, {cycle.name: stats}, cycle.name, *_key_lines(stats, "  {key:24s} {value:.4g}", "  {key:24s} {value}"))
     if args.plot:
         import io
 
@@ -406,7 +408,6 @@ def _cycles_show(args) -> int:
 
 def _cycles_generate(args) -> int:
     from ._generate import generate_cycles, random100_criteria, reference_driver_model, write_cycle_set
-    from ._io import write_json
     from ._markov import load_driver_model
 
     log = _log(args)
@@ -423,15 +424,13 @@ def _cycles_generate(args) -> int:
                                     progress=lambda r, got, total: log(f"  round {r}: {got}/{total} cycles"))
     write_cycle_set(args.out, cycles, kinds, seed=args.seed)
     log(f"hevjax cycles generate: wrote {len(cycles)} cycles and index.csv to {args.out}")
-    if args.json:
-        write_json(args.json, {c.name: k for c, k in zip(cycles, kinds)})
+    _emit(args, {c.name: k for c, k in zip(cycles, kinds)})
     return 0
 
 
 def _cycles_model(args) -> int:
     from ._cycles import load_cycles
     from ._generate import reference_driver_model
-    from ._io import write_json
     from ._markov import describe, fit_driver_model, save_driver_model
 
     from ._io import check_writable
@@ -441,11 +440,7 @@ def _cycles_model(args) -> int:
     model = fit_driver_model(load_cycles(args.cycles)) if args.cycles is not None else reference_driver_model()
     save_driver_model(model, args.out)
     summary = describe(model)
-    if args.json:
-        write_json(args.json, summary)
-    if args.json != "-":
-        for key, value in summary.items():
-            print(f"{key:24s} {value}")
+    _emit(args, summary, *_key_lines(summary, "{key:24s} {value}", "{key:24s} {value}"))
     _log(args)(f"hevjax cycles model: written to {args.out}")
     return 0
 
@@ -454,7 +449,6 @@ def _sdp_solve(args) -> int:
     import time
 
     from ._config import load_strategy_config
-    from ._io import write_json
     from ._markov import load_driver_model
     from ._params import load_vehicle
     from ._policy_iteration import PIResult
@@ -489,12 +483,9 @@ def _sdp_solve(args) -> int:
                    alpha=float(alpha), beta_kg_per_event=float(beta), grid=list(grid.shape),
                    wall_s=time.perf_counter() - t0, **info,
                    vehicle_fingerprint=m.vehicle_fingerprint, model_fingerprint=m.model_fingerprint)
-    if args.json:
-        write_json(args.json, summary)
-    if args.json != "-":
-        for key in ("result", "iterations", "states", "controls", "fallback_states", "build_s", "solve_s", "out"):
-            v = summary[key]
-            print(f"{key:18s} {v:.2f}" if isinstance(v, float) else f"{key:18s} {v}")
+    shown = {k: summary[k] for k in ("result", "iterations", "states", "controls", "fallback_states", "build_s",
+                                      "solve_s", "out")}
+    _emit(args, summary, *_key_lines(shown, "{key:18s} {value:.2f}", "{key:18s} {value}"))
     return 0 if int(m.result) == PIResult.CONVERGED else 1
 
 
@@ -646,16 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cache_report(args, payload: dict, lines: list[str]) -> int:
-    from ._io import write_json
-
-    check = getattr(args, "json", None)
-    if check == "-":
-        write_json("-", payload)
-        return 0
-    for line in lines:
-        print(line)
-    if check:
-        write_json(check, payload)
+    _emit(args, payload, *lines)
     return 0
 
 

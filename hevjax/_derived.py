@@ -11,6 +11,7 @@ run's result.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import warnings
 
@@ -18,12 +19,13 @@ import numpy as np
 
 from ._artefact import BOOL, FLOAT, ArtefactError, CacheWarning, Field, load_npz, save_npz, warn_invalid_cache
 from ._cache import artefact_path
+from ._results import PMPSolution
 
 ECMS_FACTOR_FORMAT = "hevjax.EcmsFactor/1"  # bump when PMP's method or defaults change its result
 _ECMS_FACTOR_SCHEMA = {"s0": Field(FLOAT, (), finite=True), "reachable_cycles": Field(FLOAT, ())}
 DRIVER_MODEL_METHOD = "fit_driver_model/defaults/1"  # bump when the fit's method or defaults change
 PMP_COSTATE_FORMAT = "hevjax.PmpCostates/1"  # bump when pmp_solve's method changes its result
-_PMP_FIELDS = ("costate", "equivalence_factor", "soc_final", "reachable", "converged")
+_PMP_FIELDS = tuple(f.name for f in dataclasses.fields(PMPSolution))
 _PMP_FLAGS = ("reachable", "converged")
 
 
@@ -79,11 +81,11 @@ def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool 
     if lookup_only:
         return None
     r = pmp_solve(params, cycles, progress=progress)
-    ok = r["reachable"]
+    ok = r.reachable
     if not ok.any():
         raise ValueError(f"ECMS factor: the target SOC is reachable by PMP on none of the {len(cycles)} reference "
                          "cycles; allowed: cycles on which PMP reaches the target (or give s0 in the strategy config)")
-    s0 = float(np.mean(r["equivalence_factor"][ok]))
+    s0 = float(np.mean(r.equivalence_factor[ok]))
     _store(path, "ECMS factor", lambda p: save_npz(p, ECMS_FACTOR_FORMAT,
                                                     {"s0": np.float64(s0), "reachable_cycles": np.float64(ok.sum())}))
     return s0, path, False
@@ -113,11 +115,11 @@ def cached_pmp_solve(params, cycles: list, progress=None, **options):
     if os.path.exists(path):
         try:
             a = load_npz(path, "PMP co-states", PMP_COSTATE_FORMAT, schema)
-            return {k: np.asarray(a[k]) for k in _PMP_FIELDS}, path, True
+            return PMPSolution(**{k: np.asarray(a[k]) for k in _PMP_FIELDS}), path, True
         except ArtefactError as err:
             warn_invalid_cache(err, "solving PMP again")
     r = pmp_solve(params, cycles, progress=progress, threads=threads, **options)
     _store(path, "PMP co-states", lambda p: save_npz(p, PMP_COSTATE_FORMAT,
-                                                      {k: np.asarray(r[k], bool if k in _PMP_FLAGS else np.float64)
+                                                      {k: np.asarray(getattr(r, k), bool if k in _PMP_FLAGS else np.float64)
                                                                      for k in _PMP_FIELDS}))
     return r, path, False

@@ -54,6 +54,7 @@ from ._powertrain import (
     soc_derivative_current,
 )
 from ._packing import pack_cycles
+from ._results import DPSolution, PMPSolution, PsiMatch
 from ._simulate import bucket_threads, length_buckets, map_buckets, simulate_per_cycle
 
 _UNMET = Status.DEMAND_UNMET
@@ -131,8 +132,8 @@ def equivalence_factor(params, costate):
 
 def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16, costate_range=(-2.0, 0.0),
               soc_tolerance: float = 0.002, bucket_steps: int = 1200, candidates: str = "all",
-              progress=None, threads: int | None = None, pack: bool = True) -> dict:
-    """Co-state per cycle by bisection on the final SOC; returns NumPy arrays per cycle.
+              progress=None, threads: int | None = None, pack: bool = True) -> PMPSolution:
+    """Co-state per cycle by bisection on the final SOC (a :class:`hevjax.PMPSolution`).
 
     ``candidates``: see :class:`PMP`. ``threads``: the length buckets' bisections run side by side
     on this many threads (:func:`hevjax.map_buckets`; default one per CPU core; the result does
@@ -186,8 +187,8 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
 
     for (idx, _), (lam_b, final_b, ok_b) in zip(buckets, map_buckets(bisect, buckets, threads)):
         lam[idx], final[idx], reachable[idx] = lam_b, final_b, ok_b
-    return dict(costate=lam, equivalence_factor=equivalence_factor(params, lam), soc_final=final,
-                reachable=reachable, converged=reachable & (np.abs(final - target) <= soc_tolerance))
+    return PMPSolution(costate=lam, equivalence_factor=equivalence_factor(params, lam), soc_final=final,
+                       reachable=reachable, converged=reachable & (np.abs(final - target) <= soc_tolerance))
 
 
 def vehicle_dp_model(params, n_torques, event_cost=None):
@@ -249,8 +250,9 @@ def _dp_batch(params, speed, slope, n_steps, soc_grid, n_torques, soc_tolerance,
 def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 41, soc_tolerance: float | None = None,
                     event_cost: float | None = None, bucket_steps: int = 1200, chunk: int = 25,
                     refine_infeasible: bool = True, boundary="level_set", memory_mb: float = 2048.0,
-                    progress=None) -> dict:
-    """HEV DP on each cycle: optimal candidate index per step, cost (kg; fuel plus the event cost
+                    progress=None) -> DPSolution:
+    """HEV DP on each cycle (a :class:`hevjax.DPSolution`): optimal candidate index per step, cost
+    (kg; fuel plus the event cost
     ``event_cost`` in kg per engine start or stop when given), feasibility, final SOC.
 
     The SOC grid spans the SOC window with ``n_soc`` points; the final SOC must lie
@@ -286,7 +288,7 @@ def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 
         _dp_into(out, params, cycles, retry, fine, n_torques, soc_tolerance, event_cost, bucket_steps, chunk,
                  boundary, memory_mb, progress)
         out["soc_points"][retry] = fine
-    return out
+    return DPSolution(**out)
 
 
 def _dp_into(out, params, cycles, which, n_soc, n_torques, soc_tolerance, event_cost, bucket_steps, chunk, boundary,
@@ -368,13 +370,12 @@ def default_ecms_factor(params, cycles=None) -> float:
     from ._cycles import reference_cycles
 
     r = pmp_solve(params, reference_cycles() if cycles is None else cycles)
-    ok = r["reachable"]
-    return float(np.mean(r["equivalence_factor"][ok]))
+    return float(np.mean(r.equivalence_factor[r.reachable]))
 
 
 def match_psi(params, cycles: list, target_events, *, s0: float, kp: float, n_torques: int = 41,
               psi_range=(1e-7, 1e-2), grid_points: int = 12, iterations: int = 16, jump_tolerance: float = 1e-4,
-              bucket_steps: int = 1200, progress=None) -> dict:
+              bucket_steps: int = 1200, progress=None) -> PsiMatch:
     """Per cycle, the ECMS event cost psi that gives ``target_events`` engine events (thesis 3.2.2).
 
     The event count is a step function of psi, not always monotone: a single decision that
@@ -385,7 +386,7 @@ def match_psi(params, cycles: list, target_events, *, s0: float, kp: float, n_to
     over cycles, and (4) keeps the evaluated psi (psi = 0 included) whose count is closest to
     the target. Each evaluation is one compiled run over every cycle.
 
-    Returns NumPy arrays per cycle:
+    Returns a :class:`hevjax.PsiMatch`, NumPy arrays per cycle:
 
     * ``psi`` [kg/event] and ``events``: the chosen value and its event count;
     * ``in_range``: the target lies between the counts at psi = 0 and at ``psi_range[1]``;
@@ -413,7 +414,7 @@ def match_psi(params, cycles: list, target_events, *, s0: float, kp: float, n_to
     return _search_psi(events, target, psi_range, grid_points, iterations, jump_tolerance, progress)
 
 
-def _search_psi(events, target, psi_range, grid_points, iterations, jump_tolerance, progress=None) -> dict:
+def _search_psi(events, target, psi_range, grid_points, iterations, jump_tolerance, progress=None) -> PsiMatch:
     """The search of :func:`match_psi` for any ``events(psi (n,)) -> counts (n,)``."""
     n = target.shape[0]
     rows = np.arange(n)
@@ -454,7 +455,7 @@ def _search_psi(events, target, psi_range, grid_points, iterations, jump_toleran
     matched = np.abs(got - target) <= 1.0
     narrow = (hi - lo) <= np.log1p(jump_tolerance)
     jump = in_range & ~matched & narrow & (e_lo > target + 1) & (e_hi < target - 1)
-    return dict(psi=tried_psi[best, rows], events=got, in_range=in_range, jump=jump,
-                jump_psi=np.where(jump, np.exp(0.5 * (lo + hi)), np.nan),
-                jump_events=np.stack([np.where(jump, e_lo, np.nan), np.where(jump, e_hi, np.nan)], axis=-1),
-                reachable=in_range & ~jump, matched=matched)
+    return PsiMatch(psi=tried_psi[best, rows], events=got, in_range=in_range, jump=jump,
+                    jump_psi=np.where(jump, np.exp(0.5 * (lo + hi)), np.nan),
+                    jump_events=np.stack([np.where(jump, e_lo, np.nan), np.where(jump, e_hi, np.nan)], axis=-1),
+                    reachable=in_range & ~jump, matched=matched)

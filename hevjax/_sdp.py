@@ -44,8 +44,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._cache import cache_dir  # noqa: F401 -- where solved maps are cached (re-exported)
-from ._artefact import (BOOL, FLOAT, INT, STR, ArtefactError, CacheWarning, Field, increasing, load_npz, one_of,
-                        save_npz, warn_invalid_cache, within)
+from ._artefact import (BOOL, FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_fingerprint, increasing,
+                        load_npz, one_of, save_npz, warn_invalid_cache, within)
 from ._control import AbstractController, admissible, enforce
 from ._limits import check_memory, sdp_memory_bytes
 from ._markov import DriverModel
@@ -385,13 +385,11 @@ class SDPMap(eqx.Module):
 
     def check(self, params, model: DriverModel | None = None) -> "SDPMap":
         """Raise ``ValueError`` unless the map was solved for ``params`` (and ``model``)."""
-        got = fingerprint(params)
-        if got != self.vehicle_fingerprint:
-            raise ValueError(f"SDP map solved for vehicle fingerprint {self.vehicle_fingerprint}; this vehicle's is "
-                             f"{got}: re-solve the map for this vehicle (hevjax sdp solve)")
-        if model is not None and fingerprint(model) != self.model_fingerprint:
-            raise ValueError(f"SDP map solved for driver model fingerprint {self.model_fingerprint}; this model's is "
-                             f"{fingerprint(model)}: re-solve the map for this driver model")
+        check_fingerprint("SDP map solved for", "vehicle", self.vehicle_fingerprint, fingerprint(params),
+                          "re-solve the map for this vehicle (hevjax sdp solve)")
+        if model is not None:
+            check_fingerprint("SDP map solved for", "driver model", self.model_fingerprint, fingerprint(model),
+                              "re-solve the map for this driver model", noun="model")
         return self
 
 

@@ -41,8 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._artefact import (FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_arrays, load_npz, one_of, save_npz,
-                        warn_invalid_cache, within)
+from ._artefact import (FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_arrays, check_fingerprint, load_npz,
+                        one_of, save_npz, warn_invalid_cache, within)
 from ._control import AbstractController, enforce
 from ._powertrain import Control, engine_max_torque, engine_speed, grid_demand, wheel_demand
 from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint
@@ -157,16 +157,14 @@ class SDPPolicy(eqx.Module):
 
     def check(self, params, model=None, sdp_map: SDPMap | None = None) -> "SDPPolicy":
         """Raise ``ValueError`` unless the policy was fitted for ``params`` (and ``model``, ``sdp_map``)."""
-        got = fingerprint(params)
-        if got != self.vehicle_fingerprint:
-            raise ValueError(f"SDP policy fitted for vehicle fingerprint {self.vehicle_fingerprint}; this vehicle's "
-                             f"is {got}: re-solve the map for this vehicle and refit the policy (fit_sdp_policy)")
-        if model is not None and fingerprint(model) != self.model_fingerprint:
-            raise ValueError(f"SDP policy fitted for driver model fingerprint {self.model_fingerprint}; this "
-                             f"model's is {fingerprint(model)}: refit the policy on a map of this driver model")
-        if sdp_map is not None and map_fingerprint(sdp_map) != self.map_fingerprint:
-            raise ValueError(f"SDP policy fitted to map fingerprint {self.map_fingerprint}; this map's is "
-                             f"{map_fingerprint(sdp_map)}: refit the policy to this map")
+        check_fingerprint("SDP policy fitted for", "vehicle", self.vehicle_fingerprint, fingerprint(params),
+                          "re-solve the map for this vehicle and refit the policy (fit_sdp_policy)")
+        if model is not None:
+            check_fingerprint("SDP policy fitted for", "driver model", self.model_fingerprint, fingerprint(model),
+                              "refit the policy on a map of this driver model", noun="model")
+        if sdp_map is not None:
+            check_fingerprint("SDP policy fitted to", "map", self.map_fingerprint, map_fingerprint(sdp_map),
+                              "refit the policy to this map")
         return self
 
 

@@ -43,26 +43,26 @@ def strategy_names() -> tuple[str, ...]:
 
 def _pmp(params, cycles, strategy_config, progress):
     r, _, cached = cached_pmp_solve(params, cycles, progress=progress)  # co-states are a derived artefact
-    info = dict(costates_cached=cached, costate=r["costate"].tolist(), equivalence_factor=r["equivalence_factor"].tolist(),
-                reachable=r["reachable"].tolist(), converged=r["converged"].tolist(),
-                unreachable_cycles=[c.name for c, ok in zip(cycles, r["reachable"]) if not ok],
-                optimum_feasible=r["reachable"].tolist(),
+    info = dict(costates_cached=cached, costate=r.costate.tolist(), equivalence_factor=r.equivalence_factor.tolist(),
+                reachable=r.reachable.tolist(), converged=r.converged.tolist(),
+                unreachable_cycles=[c.name for c, ok in zip(cycles, r.reachable) if not ok],
+                optimum_feasible=r.reachable.tolist(),
                 optimum_reason=[None if ok else "PMP: the target SOC is not reachable by any co-state in the "
-                                "bisection range (final SOCs at its ends do not bracket it)" for ok in r["reachable"]])
-    return PMP(costate=jnp.asarray(r["costate"])), True, info
+                                "bisection range (final SOCs at its ends do not bracket it)" for ok in r.reachable])
+    return PMP(costate=jnp.asarray(r.costate)), True, info
 
 
 def _dp(params, cycles, strategy_config, progress):
     r = dp_solve_cycles(params, cycles, progress=progress)
     longest = max(c.n_steps for c in cycles)
     choice = np.zeros((len(cycles), longest), np.int32)
-    for i, ch in enumerate(r["choice"]):
+    for i, ch in enumerate(r.choice):
         choice[i, : ch.size] = ch
-    info = dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r["fuel"], r["feasible"])],
-                dp_feasible=r["feasible"].tolist(), soc_points=r["soc_points"].tolist(),
-                optimum_feasible=r["feasible"].tolist(),
+    info = dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r.fuel, r.feasible)],
+                dp_feasible=r.feasible.tolist(), soc_points=r.soc_points.tolist(),
+                optimum_feasible=r.feasible.tolist(),
                 optimum_reason=[None if ok else f"DP: no admissible path reaches the final SOC window on the "
-                                f"{n}-point SOC grid" for ok, n in zip(r["feasible"], r["soc_points"])])
+                                f"{n}-point SOC grid" for ok, n in zip(r.feasible, r.soc_points)])
     return Replay(choice=jnp.asarray(choice)), True, info
 
 

@@ -109,7 +109,7 @@ def test_pmp_candidate_sets_are_checked():
 def test_pinned_pmp_never_shifts_the_load(params):
     cycles = hevjax.load_cycles("nycc")
     r = hevjax.pmp_solve(params, cycles, candidates="pinned")
-    ctrl = hevjax.PMP(costate=jnp.asarray(r["costate"][0]), candidates="pinned")
+    ctrl = hevjax.PMP(costate=jnp.asarray(r.costate[0]), candidates="pinned")
     sol = hevjax.simulate(params, ctrl, hevjax.batch_cycles(cycles), trajectory=True)
     t = sol.trajectory
     on = np.asarray(t.engine_on[0]) & (np.asarray(t.engine_torque[0]) > 0)
@@ -127,8 +127,8 @@ def test_load_point_shifting_is_measurable_on_wltc(params):
     fuel = {}
     for cands in ("all", "pinned"):
         r = hevjax.pmp_solve(params, cycles, candidates=cands)
-        assert bool(r["converged"][0])
-        s = hevjax.simulate(params, hevjax.PMP(costate=jnp.asarray(r["costate"]), candidates=cands), batch).summary
+        assert bool(r.converged[0])
+        s = hevjax.simulate(params, hevjax.PMP(costate=jnp.asarray(r.costate), candidates=cands), batch).summary
         fuel[cands] = float(s.fuel[0])
     thermal = float(hevjax.simulate(params, hevjax.Thermal(), batch).summary.fuel[0])
     worth = (fuel["pinned"] - fuel["all"]) / thermal

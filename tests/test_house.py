@@ -100,3 +100,18 @@ def test_architecture_module_table_matches_the_package():
     for sub in (p.parent for p in (ROOT / "hevjax").glob("*/__init__.py")):
         modules |= {sub.name} | {f"{sub.name}.{p.stem}" for p in sub.glob("*.py") if p.stem != "__init__"}
     assert sorted(modules - listed) == [] and sorted(listed - modules) == []
+
+
+def test_the_commands_write_results_through_one_emitter():
+    """Every command's JSON and tables go through ``_cli._emit``: one ``write_json`` call and the
+    table printing live there; elsewhere the CLI prints only diagnostics to stderr."""
+    src = (ROOT / "hevjax" / "_cli.py").read_text()
+    tree = ast.parse(src)
+    emit = next(f for f in tree.body if isinstance(f, ast.FunctionDef) and f.name == "_emit")
+    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)]
+    inside = {id(n) for n in ast.walk(emit)}
+    writes = [n.lineno for n in calls if n.func.id == "write_json" and id(n) not in inside]
+    assert not writes, f"write_json outside _emit at lines {writes}"
+    stdout = [n.lineno for n in calls if n.func.id == "print" and id(n) not in inside
+              and not any(k.arg == "file" for k in n.keywords)]
+    assert not stdout, f"print to standard output outside _emit at lines {stdout}"

@@ -28,28 +28,28 @@ def dp_wltc(params, wltc):
 
 
 def test_pmp_reaches_target(params, wltc, pmp_wltc):
-    assert pmp_wltc["reachable"][0] and pmp_wltc["converged"][0]
-    s = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(pmp_wltc["costate"])), wltc, per_cycle=True)
+    assert pmp_wltc.reachable[0] and pmp_wltc.converged[0]
+    s = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(pmp_wltc.costate)), wltc, per_cycle=True)
     assert abs(float(s.soc_final[0]) - 0.5) <= 0.002
-    assert pmp_wltc["costate"][0] < 0 and 1.5 < pmp_wltc["equivalence_factor"][0] < 5
+    assert pmp_wltc.costate[0] < 0 and 1.5 < pmp_wltc.equivalence_factor[0] < 5
 
 
 def test_dp_reaches_target_and_replays(params, wltc, dp_wltc):
-    assert dp_wltc["feasible"][0] and abs(dp_wltc["soc_final"][0] - 0.5) <= 0.005 + 1e-9
-    replay = hevjax.Replay(choice=jnp.asarray(dp_wltc["choice"][0])[None])
+    assert dp_wltc.feasible[0] and abs(dp_wltc.soc_final[0] - 0.5) <= 0.005 + 1e-9
+    replay = hevjax.Replay(choice=jnp.asarray(dp_wltc.choice[0])[None])
     s = hevjax.simulate_cycles(params, replay, wltc, per_cycle=True)
-    assert float(s.fuel[0]) == pytest.approx(dp_wltc["fuel"][0], rel=1e-12)
+    assert float(s.fuel[0]) == pytest.approx(dp_wltc.fuel[0], rel=1e-12)
     assert int(s.infeasible_steps[0]) == 0
 
 
 def test_pmp_and_dp_agree_within_1_percent_on_wltc(params, wltc, pmp_wltc, dp_wltc):
-    s = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(pmp_wltc["costate"])), wltc, per_cycle=True)
-    assert abs(float(s.fuel[0]) / dp_wltc["fuel"][0] - 1) <= 0.01
+    s = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(pmp_wltc.costate)), wltc, per_cycle=True)
+    assert abs(float(s.fuel[0]) / dp_wltc.fuel[0] - 1) <= 0.01
 
 
 def test_dp_window_of_one_cell_with_the_level_set(params, wltc, dp_wltc):
     # default: level set, final SOC within one cell (0.001) of 0.50; strict cannot do it
-    assert dp_wltc["feasible"][0] and abs(dp_wltc["soc_final"][0] - 0.5) <= 0.001 + 1e-9
+    assert dp_wltc.feasible[0] and abs(dp_wltc.soc_final[0] - 0.5) <= 0.001 + 1e-9
     strict = hevjax.dp_solve_cycles(params, wltc, boundary="strict", soc_tolerance=0.001, refine_infeasible=False)
     assert not strict["feasible"][0] and np.isinf(strict["fuel"][0])
     wide = hevjax.dp_solve_cycles(params, wltc, boundary="strict")  # its default window, 0.005: feasible
@@ -62,7 +62,7 @@ def test_dp_window_of_one_cell_with_the_level_set(params, wltc, dp_wltc):
 
 def test_dp_not_worse_than_thermal_and_beats_heuristic(params, wltc, dp_wltc):
     thermal = hevjax.simulate_cycles(params, hevjax.Thermal(), wltc)
-    assert dp_wltc["fuel"][0] < 0.85 * float(thermal.fuel[0])
+    assert dp_wltc.fuel[0] < 0.85 * float(thermal.fuel[0])
 
 
 def test_unreachable_target_is_reported(params):
@@ -71,7 +71,7 @@ def test_unreachable_target_is_reported(params):
     v = np.concatenate([np.linspace(0, 20, 21), np.full(n, 20.0), np.linspace(20, 0, 21)])
     cycle = hevjax.Cycle("descent", v, np.full(v.size, -0.06))
     r = hevjax.pmp_solve(params, [cycle], iterations=8)
-    assert not r["reachable"][0] and not r["converged"][0]
+    assert not r.reachable[0] and not r.converged[0]
     d = hevjax.dp_solve_cycles(params, [cycle], n_soc=101)
     assert not d["feasible"][0] and np.isinf(d["fuel"][0])
 
@@ -117,7 +117,7 @@ def test_unconstrained_ecms_close_to_pmp_on_random100(params):
     ecms = hevjax.simulate_cycles(params, hevjax.ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(3.0), psi=jnp.asarray(0.0)),
                                   cycles)
     r = hevjax.pmp_solve(params, cycles)
-    pmp = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(r["costate"])), cycles, per_cycle=True)
+    pmp = hevjax.simulate_cycles(params, hevjax.PMP(costate=jnp.asarray(r.costate)), cycles, per_cycle=True)
     assert float(ecms.soc_min.min()) >= 0.3 and float(ecms.soc_max.max()) <= 0.7
     assert abs(float(ecms.fuel.sum()) / float(pmp.fuel.sum()) - 1) <= 0.03
 
@@ -162,9 +162,9 @@ def test_psi_matching_reaches_targets(params):
                                   cycles)
     target = np.maximum(np.asarray(free.engine_events) // 3, 2)
     r = hevjax.match_psi(params, cycles, target, s0=3.0, kp=3.0)
-    assert np.all(r["reachable"])
+    assert np.all(r.reachable)
     assert np.all(np.abs(r["events"] - target) <= 1), (r["events"], target)
-    assert np.all(r["matched"]) and np.all(r["psi"] > 0)
+    assert np.all(r.matched) and np.all(r.psi > 0)
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +212,7 @@ def test_psi_search_on_a_step_function_matches_every_target():
 
     target = np.array([3.0, 7.0, 12.0, 20.0, 23.0])
     r = _search_psi(_synthetic_counts(), target, (1e-7, 1e-2), 12, 16, 1e-4)
-    assert np.all(r["in_range"]) and np.all(r["reachable"]) and not np.any(r["jump"])
+    assert np.all(r.in_range) and np.all(r.reachable) and not np.any(r.jump)
     assert np.all(np.abs(r["events"] - target) <= 1), r["events"]
 
 
@@ -221,9 +221,9 @@ def test_psi_search_flags_a_jump_across_the_target_as_unreachable():
 
     target = np.array([15.0, 8.0])        # 15 lies inside the jump 20 -> 10; 8 below it is reachable
     r = _search_psi(_synthetic_counts(jump_at=3e-5), target, (1e-7, 1e-2), 12, 16, 1e-4)
-    assert r["in_range"].tolist() == [True, True]
-    assert r["jump"].tolist() == [True, False] and r["reachable"].tolist() == [False, True]
-    assert abs(r["jump_psi"][0] / 3e-5 - 1) < 1e-4 and r["jump_events"][0].tolist() == [20.0, 10.0]
+    assert r.in_range.tolist() == [True, True]
+    assert r.jump.tolist() == [True, False] and r.reachable.tolist() == [False, True]
+    assert abs(r.jump_psi[0] / 3e-5 - 1) < 1e-4 and r.jump_events[0].tolist() == [20.0, 10.0]
     assert np.abs(r["events"][1] - 8) <= 1
 
 
@@ -233,3 +233,20 @@ def test_psi_matching_rejects_bad_arguments(params):
         hevjax.match_psi(params, cycles, [1, 2], s0=3.0, kp=3.0)
     with pytest.raises(ValueError, match=r"psi_range \(0.0, 0.001\); allowed: 0 < low < high"):
         hevjax.match_psi(params, cycles, [4], s0=3.0, kp=3.0, psi_range=(0.0, 1e-3))
+
+
+def test_results_are_typed_with_one_json_form(pmp_wltc, dp_wltc):
+    from hevjax._optimal import _search_psi
+
+    m = _search_psi(_synthetic_counts(jump_at=3e-5), np.array([15.0, 8.0]), (1e-7, 1e-2), 12, 16, 1e-4)
+    for r, cls in ((pmp_wltc, hevjax.PMPSolution), (dp_wltc, hevjax.DPSolution), (m, hevjax.PsiMatch)):
+        assert type(r) is cls and isinstance(r, hevjax.Result)
+        j = r.to_json()
+        assert list(j) == list(r.keys()) and json.loads(json.dumps(j, allow_nan=False)) == j  # strict JSON
+        for key in r.keys():  # dict-style reads, as the old dicts'
+            assert r[key] is getattr(r, key) and key in r
+    assert m.to_json()["jump_psi"][1] is None  # NaN -> None
+    with pytest.raises(KeyError, match=r"PsiMatch has no field 'beta'; fields: \['psi', "):
+        m["beta"]
+    with pytest.raises(AttributeError):
+        m.psi = None  # frozen

@@ -86,8 +86,8 @@ def _controllers(params, cycle, sdp_map):
             ("ecms", hevjax.ECMS(s0=jnp.asarray(2.5), kp=jnp.asarray(2.0), psi=jnp.asarray(0.0),
                                  n_torques=N_TORQUES), False),
             ("sdp", hevjax.SDP(map=sdp_map), False),
-            ("pmp", hevjax.PMP(costate=jnp.asarray(pmp["costate"]), n_torques=N_TORQUES), True),
-            ("dp", hevjax.Replay(choice=jnp.asarray(dp["choice"][0])[None], n_torques=N_TORQUES), True)]
+            ("pmp", hevjax.PMP(costate=jnp.asarray(pmp.costate), n_torques=N_TORQUES), True),
+            ("dp", hevjax.Replay(choice=jnp.asarray(dp.choice[0])[None], n_torques=N_TORQUES), True)]
 
 
 def _check_run(params, name, sol):
@@ -129,7 +129,7 @@ def test_climb_online_strategies_stay_in_window_and_count_unmet(params, small_sd
         assert float(sol.summary.soc_final[0]) >= 0.30
     r = hevjax.run_strategy(params, hevjax.Heuristic.from_config(), [cycle], name="heuristic")
     row = r["per_cycle"]["climb"]
-    assert not r["feasible"] and not row["feasible"] and "demand unmet" in row["infeasible_reasons"][0]
+    assert not r.feasible and not row["feasible"] and "demand unmet" in row["infeasible_reasons"][0]
     assert row["fuel_l_per_100km_corrected"] > 0  # no negative corrected fuel
 
 

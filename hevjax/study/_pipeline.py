@@ -193,10 +193,10 @@ def _matched_kp(st: _Study, s0) -> list:
     rows, n = [], len(st.cycles)
     for k in ECMS_KPS:
         mk = match_psi(st.params, st.cycles, events_target(st.cycles), s0=s0, kp=k, grid_points=8, iterations=10)
-        ck = ECMS(s0=jnp.full(n, s0), kp=jnp.full(n, k), psi=jnp.asarray(mk["psi"]))
+        ck = ECMS(s0=jnp.full(n, s0), kp=jnp.full(n, k), psi=jnp.asarray(mk.psi))
         rk = run_strategy(st.params, ck, st.cycles, name="ecms", per_cycle=True)
         rows.append(dict(kp=k, fuel=rk["fuel_l_per_100km_corrected"], final_soc=rk["final_soc_mean"],
-                         matched=int(mk["matched"].sum()), reachable=int(mk["reachable"].sum())))
+                         matched=int(mk.matched.sum()), reachable=int(mk.reachable.sum())))
     return rows
 
 
@@ -222,7 +222,7 @@ def _ecms_after_sdp(st: _Study, grid: _EcmsGrid, sdp_cal: dict):
     st.log(f"ECMS: k_p = {kp:g}; psi matched to SDP's events per cycle ...")
     target = np.array([sdp_cal["per_cycle"][c.name]["engine_events"] for c in cycles], float)
     m = match_psi(st.params, cycles, target, s0=s0, kp=kp)
-    ecms_ctrl = ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), kp), psi=jnp.asarray(m["psi"]))
+    ecms_ctrl = ECMS(s0=jnp.full(len(cycles), s0), kp=jnp.full(len(cycles), kp), psi=jnp.asarray(m.psi))
     ecms_cal = run_strategy(st.params, ecms_ctrl, cycles, name="ecms", per_cycle=True)
     st.log("minimum dwell time: ECMS (k_p re-checked against the SOC constraints) ...")
     kp_dwell = kp
@@ -374,8 +374,8 @@ def _calibrate(st: _Study):
     dwell_fuel = {"sdp": {d: [r["fuel_l_per_100km_corrected"] for r in rows] for d, rows in sdp_by_dwell.items()},
                   "ecms": {d: [r["fuel_l_per_100km_corrected"] for r in rows] for d, rows in ecms_by_dwell.items()}}
     cal = StudyCalibration(
-        sdp_alpha=alpha, sdp_beta=beta, ecms_s0=grid.s0, ecms_kp=grid.kp, ecms_psi_matched=tuple(m["psi"].tolist()),
-        ecms_psi_jumps=int(m["jump"].sum()), ecms_psi_matched_within_one=int(m["matched"].sum()),
+        sdp_alpha=alpha, sdp_beta=beta, ecms_s0=grid.s0, ecms_kp=grid.kp, ecms_psi_matched=tuple(m.psi.tolist()),
+        ecms_psi_jumps=int(m.jump.sum()), ecms_psi_matched_within_one=int(m.matched.sum()),
         dwell_sdp_beta=lowest_fuel(DWELL_BETAS, dwell_fuel["sdp"][20.0]), dwell_ecms_kp=kp_dwell,
         dwell_ecms_psi=lowest_fuel(DWELL_BETAS, dwell_fuel["ecms"][20.0]),
         sdp_alpha_sweep=sweep_record(alpha_rows, ALPHA_SWEEP_KEYS), sdp_beta_sweep=sweep_record(beta_rows, BETA_SWEEP_KEYS),
