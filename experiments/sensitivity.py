@@ -133,8 +133,8 @@ def evaluate(raw: dict, candidates: str) -> dict:
     for name, cands in (("pmp", candidates), ("pinned", "pinned")):
         r = hevjax.pmp_solve(params, cycles, candidates=cands)
         ctrl = hevjax.PMP(costate=np.asarray(r.costate), candidates=cands)
-        out[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=True, soc_offsets=())
-        out[name]["converged"] = r.converged.tolist()
+        out[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=True,
+                                 soc_offsets=()).annotate(converged=r.converged.tolist())
     add_gains(out)
     pc = {k: v["per_cycle"] for k, v in out.items()}
     w, u = CYCLES

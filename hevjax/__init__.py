@@ -16,7 +16,7 @@ from ._calibrate import (
     relaxed_step,
 )
 from ._artefact import ArtefactError, CacheWarning
-from ._results import DPSolution, PMPSolution, PsiMatch, Result
+from ._results import DPSolution, PMPSolution, PsiMatch, Result, StrategySummary
 from ._cache import (
     cache_dir,
     cache_info,

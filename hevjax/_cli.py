@@ -66,8 +66,8 @@ def _run_strategies(args, names, default_cycles):
             name, params, cycles, args.strategy_config, sdp_map=getattr(args, "map", None),
             progress=lambda *a, tag=tag: log(f"{tag}: ... {'/'.join(str(x) for x in a)}"))
         log(f"{tag}: simulating ...")
-        results[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
-        results[name]["wall_s"] = time.perf_counter() - t0
+        results[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle,
+                                     info=info).annotate(wall_s=time.perf_counter() - t0)
         log(f"  [{i + 1}/{len(run)}] {name}: {_num(results[name]['fuel_l_per_100km_corrected'], 0, 3)} l/100 km "
             f"(corrected) in {results[name]['wall_s']:.1f} s"
             + ("" if results[name]["feasible"] else f"; INFEASIBLE on {len(results[name]['infeasible_cycles'])} cycle(s)"))

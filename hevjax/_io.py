@@ -37,6 +37,8 @@ def strict_json(data):
 
     Where hevjax knows why a figure is undefined it says so next to it (``undefined`` dicts);
     this is the last guard, so that no ``NaN``/``Infinity`` token ever reaches a file."""
+    if hasattr(data, "to_json") and not isinstance(data, type):  # a typed result (hevjax.Result)
+        return strict_json(data.to_json())
     if isinstance(data, dict):
         return {k: strict_json(v) for k, v in data.items()}
     if isinstance(data, (list, tuple)):

@@ -9,6 +9,7 @@ against the dicts these functions used to return keeps working.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -20,16 +21,16 @@ class Result:
 
     def to_json(self) -> dict:
         """The fields as strict JSON (arrays as lists, non-finite floats as ``None``)."""
-        return strict_json({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+        return strict_json({k: self[k] for k in self.keys()})
 
     def keys(self) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(self))
 
     def items(self):
-        return tuple((k, getattr(self, k)) for k in self.keys())
+        return tuple((k, self[k]) for k in self.keys())
 
     def get(self, key: str, default=None):
-        return getattr(self, key) if key in self.keys() else default
+        return self[key] if key in self.keys() else default
 
     def __getitem__(self, key: str):
         if key not in self.keys():
@@ -89,3 +90,105 @@ class PsiMatch(Result):
     jump_events: np.ndarray
     reachable: np.ndarray
     matched: np.ndarray
+
+
+_UNSET_WHEN_NONE = ("soc_window_ok", "final_soc_ok", "wall_s")  # left out of the JSON until set
+GAIN_KEYS = ("gain_vs_thermal_pct", "gain_vs_thermal_pct_cycle_mean")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StrategySummary(Result):
+    """The study's figures of one strategy on a set of cycles (:func:`hevjax.run_strategy`,
+    :func:`hevjax.sweep`).
+
+    Fuel: ``fuel_l_per_100km`` (total fuel / total distance), ``..._cycle_mean`` (mean of the
+    per-cycle figures), ``..._corrected[_cycle_mean]`` (SOC-corrected), ``None`` where undefined
+    with the reason in ``undefined``; ``fuel_g`` in g. ``by_kind``: the same fuel figures per
+    cycle kind; ``per_cycle``: one row per cycle (name -> dict). Events per minute, SOC figures
+    (fraction), dwell times (s), ``unmet_s`` (s), the pathway efficiencies (thesis 3.14-3.17;
+    ``None`` where undefined). ``settings``: the strategy's own figures (``kp``, ``alpha``, ...),
+    spliced into the JSON before ``per_cycle``. Set later: ``soc_window_ok`` and ``final_soc_ok``
+    (:func:`hevjax.sweep`), ``wall_s``, ``notes`` (anything else, via :meth:`annotate`) and
+    ``gains`` (:func:`hevjax.add_gains`: ``gain_vs_thermal_pct`` and ``..._cycle_mean``, %)."""
+
+    strategy: str
+    feasible: bool
+    infeasible_cycles: list
+    n_cycles: int
+    distance_km: float
+    zero_distance_cycles: int
+    fuel_l_per_100km: float | None
+    fuel_l_per_100km_cycle_mean: float | None
+    fuel_l_per_100km_corrected: float | None
+    fuel_l_per_100km_corrected_cycle_mean: float | None
+    undefined: dict
+    fuel_g: float | None
+    by_kind: dict
+    duration_s: float
+    engine_events_per_min: float
+    final_soc_mean: float
+    final_soc_min: float
+    soc_min: float
+    soc_max: float
+    dwell_times: int
+    short_dwell_share: float
+    short_dwell_threshold_s: float
+    dwell_histogram: list
+    unmet_s: float
+    short_dwell_times: int
+    rule_counts: dict
+    eta_direct: float | None
+    eta_indirect: float | None
+    eta_recharge: float | None
+    eta_discharge: float | None
+    z_direct: float | None
+    eta_powertrain: float | None
+    soc_correction_initial_socs: list
+    settings: dict
+    per_cycle: dict
+    soc_window_ok: bool | None = None
+    final_soc_ok: bool | None = None
+    wall_s: float | None = None
+    notes: dict = dataclasses.field(default_factory=dict)
+    gains: tuple | None = None
+
+    def __post_init__(self):
+        names = {f.name for f in dataclasses.fields(self)} | set(GAIN_KEYS)
+        for group in ("settings", "notes"):
+            clash = sorted(set(getattr(self, group)) & names)
+            if clash:
+                raise ValueError(f"StrategySummary {group} keys {clash}; allowed: names that are not fields")
+
+    @functools.cached_property
+    def _view(self) -> dict:
+        """The flat record of the JSON form, in its order (before strict JSON)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("settings", "notes"):
+                out.update(value)
+            elif f.name == "gains":
+                if value is not None:
+                    out.update(zip(GAIN_KEYS, value))
+            elif not (f.name in _UNSET_WHEN_NONE and value is None):
+                out[f.name] = value
+        return out
+
+    def to_json(self) -> dict:
+        return strict_json(self._view)
+
+    def keys(self) -> tuple[str, ...]:
+        return tuple(self._view)
+
+    def __getitem__(self, key: str):
+        try:
+            return self._view[key]
+        except KeyError:
+            raise KeyError(f"StrategySummary has no figure {key!r}; figures: {list(self._view)}") from None
+
+    def annotate(self, **values) -> "StrategySummary":
+        """A copy with ``soc_window_ok``, ``final_soc_ok`` or ``wall_s`` set, and any other
+        figure added to ``notes``."""
+        fields = {k: v for k, v in values.items() if k in _UNSET_WHEN_NONE}
+        notes = {k: v for k, v in values.items() if k not in _UNSET_WHEN_NONE}
+        return dataclasses.replace(self, **fields, notes={**self.notes, **notes} if notes else self.notes)

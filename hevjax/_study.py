@@ -8,6 +8,7 @@ write as JSON.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -20,6 +21,7 @@ from ._derived import cached_ecms_factor, cached_pmp_solve
 from ._optimal import ECMS, PMP, Replay, dp_solve_cycles
 from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ._powertrain import Status
+from ._results import GAIN_KEYS, StrategySummary
 from ._sharding import leading_size
 from ._simulate import (
     fuel_l_per_100km,
@@ -152,8 +154,9 @@ def _nan_to_none(x):
 
 def run_strategy(params, controller: AbstractController, cycles: list, *, name: str = "",
                  soc_offsets=SOC_CORRECTION_OFFSETS, bucket_steps: int = 1200, per_cycle: bool = False,
-                 info: dict | None = None, devices=None) -> dict:
-    """Simulate ``controller`` on ``cycles`` and reduce to the study's figures (JSON-ready dict).
+                 info: dict | None = None, devices=None) -> StrategySummary:
+    """Simulate ``controller`` on ``cycles`` and reduce to the study's figures (a
+    :class:`hevjax.StrategySummary`; ``info``: its ``settings``).
 
     Runs the nominal simulation from ``params.soc_initial`` and, for the
     SOC-corrected fuel, one run per initial-SOC offset (see hevjax._metrics).
@@ -167,13 +170,12 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
                                     runner=simulate_initial_soc, initial_socs=socs, per_cycle=per_cycle,
                                     devices=devices))
     out = summarize_runs(params, cycles, runs, name=name or type(controller).__name__.lower(), info=info)
-    out["wall_s"] = time.perf_counter() - t0
-    return out
+    return out.annotate(wall_s=time.perf_counter() - t0)
 
 
-def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | None = None) -> dict:
+def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | None = None) -> StrategySummary:
     """The study's figures from summaries of runs from several initial SOCs (leading axis:
-    run; run 0 is the nominal one), as a JSON-ready dict (see :func:`run_strategy`)."""
+    run; run 0 is the nominal one), as a :class:`hevjax.StrategySummary` (see :func:`run_strategy`)."""
     socs = runs["soc_initial"][:, 0]
     s = {k: v[0] for k, v in runs.items() if k not in ("pathway", "rules")}
     s["pathway"] = {k: v[0] for k, v in runs["pathway"].items()}
@@ -227,7 +229,7 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
     agg = pathway_efficiencies(total)
     infeasible = [n for n, r in rows.items() if not r["feasible"]]
     undefined_fuel = [n for n, r in rows.items() if r["fuel_g"] is None]
-    return dict(
+    return StrategySummary(
         strategy=name, feasible=not infeasible, infeasible_cycles=infeasible,
         **fuel_averages(rows), fuel_g=None if undefined_fuel else float(s["fuel"].sum()) * 1e3,
         by_kind={k: fuel_averages({n: r for n, r in rows.items() if kinds[n] == k}) for k in KINDS
@@ -244,7 +246,7 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
         rule_counts={k: int(v.sum()) for k, v in rules.items()},
         **{k: _nan_to_none(v) for k, v in agg.items()},
         soc_correction_initial_socs=socs.tolist(),
-        **info, per_cycle=rows)
+        settings=info, per_cycle=rows)
 
 
 def fuel_averages(rows: dict) -> dict:
@@ -286,22 +288,26 @@ def gain_pct(fuel, base):
 
 
 def add_gains(results: dict, baseline: str = "thermal") -> None:
-    """Gains against ``baseline`` on every strategy (from the SOC-corrected fuel), in place:
-    ``gain_vs_thermal_pct`` (total/total), ``gain_vs_thermal_pct_cycle_mean`` (from the means
-    of per-cycle figures), the same in ``by_kind``, and per cycle."""
+    """Gains against ``baseline`` on every strategy (from the SOC-corrected fuel): each summary of
+    ``results`` (name -> :class:`hevjax.StrategySummary`) is replaced by one with ``gains``
+    (``gain_vs_thermal_pct`` total/total, ``gain_vs_thermal_pct_cycle_mean`` from the means of
+    per-cycle figures), the same in ``by_kind``, and per cycle."""
     base = results.get(baseline)
     corr, mean = "fuel_l_per_100km_corrected", "fuel_l_per_100km_corrected_cycle_mean"
-    for r in results.values():
-        r["gain_vs_thermal_pct"] = None if base is None else gain_pct(r[corr], base[corr])
-        r["gain_vs_thermal_pct_cycle_mean"] = None if base is None else gain_pct(r.get(mean), base.get(mean))
-        for kind, k in r.get("by_kind", {}).items():
-            b = None if base is None else base.get("by_kind", {}).get(kind)
-            k["gain_vs_thermal_pct"] = None if b is None else gain_pct(k.get(corr), b.get(corr))
-            k["gain_vs_thermal_pct_cycle_mean"] = None if b is None else gain_pct(k.get(mean), b.get(mean))
+
+    def gains(k, b):
+        return dict(zip(GAIN_KEYS, (None, None) if b is None else (gain_pct(k.get(corr), b.get(corr)),
+                                                                    gain_pct(k.get(mean), b.get(mean)))))
+
+    for key, r in results.items():
+        by_kind = {kind: {**k, **gains(k, None if base is None else base.get("by_kind", {}).get(kind))}
+                   for kind, k in r.get("by_kind", {}).items()}
+        per_cycle = {}
         for name, c in r["per_cycle"].items():
             b = None if base is None else base["per_cycle"].get(name)
-            c["gain_vs_thermal_pct"] = None if b is None else gain_pct(c["fuel_l_per_100km_corrected"],
-                                                                    b["fuel_l_per_100km_corrected"])
+            per_cycle[name] = {**c, GAIN_KEYS[0]: None if b is None else gain_pct(c[corr], b[corr])}
+        total = tuple(gains(r, base).values())
+        results[key] = dataclasses.replace(r, by_kind=by_kind, per_cycle=per_cycle, gains=total)
 
 
 def table(results: dict) -> str:
@@ -406,10 +412,9 @@ def sweep(params, cycles: list, controllers, infos: list | None = None, *, name:
         per["rules"] = {key: np.stack([run["rules"][key][j] for run in runs]) for key in runs[0]["rules"]}
         res = summarize_runs(params, cycles, per, name=name, info=info)
         # the step never lets the SOC leave the window, so the constraint reads: never at its bounds
-        res["soc_window_ok"] = bool(per["soc_min"][0].min() > float(b.soc_min) + SOC_BOUND_MARGIN
-                                    and per["soc_max"][0].max() < float(b.soc_max) - SOC_BOUND_MARGIN)
-        res["final_soc_ok"] = bool(per["soc_final"][0].min() >= 0.40)
-        out.append(res)
+        out.append(res.annotate(soc_window_ok=bool(per["soc_min"][0].min() > float(b.soc_min) + SOC_BOUND_MARGIN
+                                                   and per["soc_max"][0].max() < float(b.soc_max) - SOC_BOUND_MARGIN),
+                                final_soc_ok=bool(per["soc_final"][0].min() >= 0.40)))
     return out
 
 

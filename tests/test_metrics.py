@@ -285,3 +285,32 @@ def test_cli_compare_default(capsys):
     captured = capsys.readouterr()
     assert "heuristic" in captured.out and "sdp" in captured.out and "thermal !" in captured.out
     assert "thermal is infeasible on 36 of 100 cycle(s)" in captured.err
+
+
+def test_strategy_summary_is_typed_and_its_json_is_the_flat_record(params, some_cycles):
+    cycles = some_cycles[:2]
+    results = {name: hevjax.run_strategy(params, ctrl, cycles, name=name, info=info)
+               for name, ctrl, info in (("thermal", hevjax.Thermal(), None),
+                                        ("heuristic", hevjax.Heuristic.from_config(), dict(kp=1.5)))}
+    r = results["heuristic"]
+    assert isinstance(r, hevjax.StrategySummary) and r.settings == dict(kp=1.5) and r.wall_s > 0
+    j = r.to_json()
+    keys = list(j)
+    # the settings spliced before per_cycle; wall_s after it; the sweep's flags absent until set
+    assert keys.index("soc_correction_initial_socs") < keys.index("kp") < keys.index("per_cycle") < keys.index("wall_s")
+    assert "soc_window_ok" not in j and "gain_vs_thermal_pct" not in j and "settings" not in j
+    assert r["kp"] == 1.5 and r["fuel_l_per_100km_corrected"] == r.fuel_l_per_100km_corrected
+    assert dict(r)["per_cycle"] is r.per_cycle and list(r.keys()) == keys
+    hevjax.add_gains(results)
+    g = results["heuristic"]
+    assert g is not r and "gain_vs_thermal_pct" not in r  # a new summary; the old one unchanged
+    assert list(g.to_json())[-2:] == ["gain_vs_thermal_pct", "gain_vs_thermal_pct_cycle_mean"]
+    assert g["gain_vs_thermal_pct"] == pytest.approx(
+        100 * (1 - g.fuel_l_per_100km_corrected / results["thermal"].fuel_l_per_100km_corrected))
+    assert all("gain_vs_thermal_pct" in row for row in g.per_cycle.values())
+    a = g.annotate(soc_window_ok=True, converged=[True, True])
+    assert a.soc_window_ok and a.notes == dict(converged=[True, True]) and list(a.to_json())[-3] == "converged"
+    with pytest.raises(KeyError, match=r"StrategySummary has no figure 'beta'; figures: \['strategy', "):
+        g["beta"]
+    with pytest.raises(ValueError, match=r"StrategySummary settings keys \['fuel_g'\]; allowed: names that are not"):
+        hevjax.run_strategy(params, hevjax.Thermal(), cycles, info=dict(fuel_g=1.0))
