@@ -1,25 +1,31 @@
-"""Verified ``.npz`` artefacts: what hevjax writes, it checks when it reads it back.
+"""Verified artefacts: what hevjax writes, it checks when it reads it back.
 
-An artefact (an SDP map, an SDP policy, a driver model) is one ``.npz`` archive holding
-its arrays, a format version ``__format__`` and a content checksum ``__checksum__``
-(SHA-256 over the sorted keys and each array's dtype, shape and bytes). It is written
-through a uniquely named temporary file and a rename (:func:`save_npz`), so a reader
-never sees a half-written file, and two writers of the same path both succeed (the
-last rename wins).
+An artefact (an SDP map, an SDP policy, a driver model, a cached derived result) is a pytree
+written by :func:`save_tree`: ``MAGIC``, the length of a JSON header (8 bytes, little-endian),
+the header, then the leaves as :func:`equinox.tree_serialise_leaves` writes them (``.npy``
+records in flattening order). The header (JSON) holds the format version, the artefact's
+metadata (fingerprints, static settings), each leaf's name (its path in the tree, ``grid.soc``,
+``net.layers[0].weight``), dtype and shape, the leaves' length in bytes and a SHA-256
+checksum over the rest of the header and the leaves.
+It is written through a uniquely named temporary file and a rename, so a reader never sees a
+half-written file, and two writers of the same path both succeed (the last rename wins).
 
-Reading (:func:`load_npz` = :func:`read_npz` then :func:`check_arrays`) raises
-:class:`ArtefactError` (a ``ValueError``) naming the file and what is wrong with it:
+Reading (:func:`load_tree`) raises :class:`ArtefactError` (a ``ValueError``) naming the file and
+what is wrong with it:
 
-* it cannot be read (missing, empty, truncated, damaged: any error of the zip or
-  ``.npy`` layers, never a bare ``BadZipFile``/``EOFError``/``KeyError``);
+* it cannot be read (missing, empty, truncated, damaged, not an artefact at all);
 * its format version is missing or another one than expected (found and expected named);
-* its checksum is missing or does not match (the contents changed since it was saved);
-* against a schema (``{name: Field}``): an array is missing, has another dtype kind, another
-  number of dimensions or a shape that disagrees with the other arrays (symbolic dims such as
-  ``("nx", "nv", "na", 2)`` are bound across the arrays of one file), holds non-finite values
-  where finite ones are required, or fails its own check (:func:`increasing`, :func:`within`,
-  :func:`one_of`, ... or any callable).
+* its checksum does not match (the contents changed since it was saved);
+* against a schema (``{leaf name: Field}``): a leaf is missing or unexpected, has another dtype
+  kind, another number of dimensions or a shape that disagrees with the other leaves (symbolic
+  dims such as ``("nx", "nv", "na", 2)`` are bound across the leaves of one file), holds
+  non-finite values where finite ones are required, or fails its own check (:func:`increasing`,
+  :func:`within`, :func:`one_of`, ... or any callable); metadata against ``{key: check}`` alike.
 
+The leaves are then read by :func:`equinox.tree_deserialise_leaves` into a skeleton of the
+artefact's type (:func:`module_skeleton`), which checks every shape and dtype once more.
+Artefacts written as ``.npz`` by hevjax before this format are reported as not being artefacts
+of this kind: solve, fit or cache them again.
 The checksum detects accidental damage and edits; it is not a signature.
 """
 
@@ -28,7 +34,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import json
 import os
+import struct
+import typing
 import warnings
 from typing import Callable, Mapping
 
@@ -36,8 +45,8 @@ import numpy as np
 
 from ._io import write_atomic_bytes
 
-FORMAT_KEY = "__format__"
-CHECKSUM_KEY = "__checksum__"
+MAGIC = b"HEVJAX-ARTEFACT\n"
+_LENGTH = struct.Struct("<Q")
 
 # dtype kinds (numpy ``dtype.kind``) a Field may ask for
 BOOL, FLOAT, INT, STR = "b", "f", "iu", "U"
@@ -67,81 +76,216 @@ def warn_invalid_cache(err: ArtefactError, action: str, stacklevel: int = 3) -> 
 # writing
 
 
-def checksum(arrays: Mapping[str, np.ndarray]) -> str:
-    """SHA-256 (hex) over the sorted keys (``__checksum__`` excluded) and each array's dtype,
-    shape and bytes."""
-    h = hashlib.sha256()
-    for key in sorted(k for k in arrays if k != CHECKSUM_KEY):
-        a = np.ascontiguousarray(arrays[key])
-        h.update(f"{key}\0{a.dtype.str}\0{a.shape}\0".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+def leaf_name(path) -> str:
+    """A leaf's name from its pytree path: attributes and dict keys joined by ``.``, sequence
+    indices as ``[i]`` (``grid.soc``, ``net.layers[0].weight``)."""
+    import jax
+
+    out = ""
+    for key in path:
+        if isinstance(key, jax.tree_util.SequenceKey):
+            out += f"[{key.idx}]"
+        else:
+            name = key.name if isinstance(key, jax.tree_util.GetAttrKey) else getattr(key, "key", key)
+            out += ("." if out else "") + str(name)
+    return out
 
 
-def save_npz(path: "str | os.PathLike", format: str, arrays: Mapping) -> None:
-    """Write ``arrays`` (names not starting with ``__``) with ``__format__ = format`` and
-    ``__checksum__`` to ``path``: an uncompressed ``.npz``, written atomically (a uniquely
-    named temporary file in the same folder, then a rename)."""
-    reserved = [k for k in arrays if k.startswith("__")]
-    if reserved:
-        raise ValueError(f"array names {reserved}; allowed: names not starting with '__'")
-    data = {k: np.asarray(v) for k, v in arrays.items()}
-    data[FORMAT_KEY] = np.asarray(format)
-    data[CHECKSUM_KEY] = np.asarray(checksum(data))
+def _checksum(header: dict, leaves: bytes) -> str:
+    body = json.dumps({k: v for k, v in header.items() if k != "checksum"}, sort_keys=True).encode()
+    return hashlib.sha256(body + b"\0" + leaves).hexdigest()
+
+
+def _write(path, format: str, metadata: Mapping, described: list, leaves: bytes) -> None:
+    header = dict(format=format, metadata=dict(metadata), leaves=described, leaf_bytes=len(leaves))
+    header["checksum"] = _checksum(header, leaves)
+    text = json.dumps(header, sort_keys=True).encode()
+    write_atomic_bytes(path, MAGIC + _LENGTH.pack(len(text)) + text + leaves)
+
+
+def save_tree(path: "str | os.PathLike", format: str, tree, metadata: Mapping | None = None) -> None:
+    """Write ``tree`` (array leaves: :func:`equinox.tree_serialise_leaves`) with ``format`` and
+    ``metadata`` (JSON: fingerprints, static settings) to ``path``, atomically."""
+    import equinox as eqx
+    import jax
+
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    described = [dict(name=leaf_name(p), dtype=np.asarray(x).dtype.str, shape=list(np.shape(x))) for p, x in flat]
     buf = io.BytesIO()
-    np.savez(buf, **data)
-    write_atomic_bytes(path, buf.getvalue())
+    eqx.tree_serialise_leaves(buf, tree)
+    _write(path, format, metadata or {}, described, buf.getvalue())
+
+
+def write_leaves(path: "str | os.PathLike", format: str, metadata: Mapping, leaves: Mapping) -> None:
+    """Write named arrays as an artefact, in their order, without a tree (tools and tests: a file
+    :func:`load_tree` reads exactly as one :func:`save_tree` wrote)."""
+    buf = io.BytesIO()
+    described = []
+    for name, value in leaves.items():
+        a = np.asarray(value)
+        described.append(dict(name=name, dtype=a.dtype.str, shape=list(a.shape)))
+        np.save(buf, a, allow_pickle=False)
+    _write(path, format, metadata, described, buf.getvalue())
 
 
 # ---------------------------------------------------------------------------------------------
 # reading
 
 
-def read_npz(path: "str | os.PathLike", what: str, format: str, remedy: str = "") -> dict[str, np.ndarray]:
-    """Every array of the ``.npz`` at ``path``, after checking that it can be read (all of it),
-    that its format version is ``format`` and that its checksum matches its contents.
-    ``what`` names the artefact in errors; ``remedy`` says what to do about a file of
-    another format version. Raises :class:`ArtefactError`."""
+@dataclasses.dataclass(frozen=True)
+class RawArtefact:
+    """A file's parts after the format and checksum checks: ``metadata``, the named ``leaves``
+    (NumPy arrays, in the file's order) and the serialised ``payload``."""
+
+    metadata: dict
+    leaves: dict
+    payload: bytes
+
+
+def read_leaves(path: "str | os.PathLike", what: str, format: str, remedy: str = "") -> RawArtefact:
+    """The artefact at ``path`` after checking that it can be read (all of it), that its format
+    version is ``format`` and that its checksum matches its contents. ``what`` names the
+    artefact in errors; ``remedy`` says what to do about a file of another format version.
+    Raises :class:`ArtefactError`."""
     p = os.fspath(path)
+    noun = what.replace(" ", "-")  # "driver model" -> "a hevjax driver-model file"
     try:
         with open(p, "rb") as fh:
-            head = fh.read(2)
-        if head != b"PK":  # np.load would try a .npy or a pickle
-            raise ValueError("an empty file" if not head else "not an .npz (zip) archive")
-        with np.load(p, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}  # reads (and CRC-checks) every member
-    except Exception as err:  # noqa: BLE001 -- OSError, BadZipFile, EOFError, ValueError, zlib.error, ...
-        raise ArtefactError(what, p, f"cannot be read ({type(err).__name__}: {err}): missing, empty, truncated "
-                                     f"or damaged") from None
-    _check_format(arrays, p, what, format, remedy)
-    _check_checksum(arrays, p, what)
-    return arrays
+            data = fh.read()
+    except OSError as err:
+        raise ArtefactError(what, p, f"cannot be read ({type(err).__name__}: {err}): missing or unreadable") from None
+    if data.startswith(b"PK"):  # the .npz archives of hevjax before this format
+        raise ArtefactError(what, p, f"is an .npz archive, not a hevjax {noun} file of this version (expected "
+                                     f"{format!r}; earlier versions of hevjax wrote .npz"
+                                     + (f": {remedy})" if remedy else ")"))
+    if not data.startswith(MAGIC):
+        problem = "an empty file" if not data else f"not a hevjax artefact (expected a hevjax {noun} file)"
+        raise ArtefactError(what, p, f"cannot be read ({problem})")
+    try:
+        (n,) = _LENGTH.unpack_from(data, len(MAGIC))
+        start = len(MAGIC) + _LENGTH.size
+        header = json.loads(data[start: start + n].decode())
+        payload = data[start + n:]
+        if not isinstance(header, dict):
+            raise ValueError("the header is not a JSON object")
+    except Exception as err:  # noqa: BLE001 -- struct.error, UnicodeDecodeError, JSONDecodeError, ...
+        raise ArtefactError(what, p, f"cannot be read ({type(err).__name__}: {err}): truncated or damaged") from None
+    _check_format(header.get("format"), p, what, format, remedy)
+    if header.get("leaf_bytes") != len(payload):
+        raise ArtefactError(what, p, f"cannot be read (truncated: {len(payload)} bytes of leaves, the header says "
+                                     f"{header.get('leaf_bytes')})")
+    if "checksum" not in header:
+        raise ArtefactError(what, p, "has no checksum")
+    if header["checksum"] != _checksum(header, payload):
+        raise ArtefactError(what, p, "fails its checksum: the contents changed since it was saved (edited or "
+                                     "damaged)")
+    try:
+        f = io.BytesIO(payload)
+        leaves = {d["name"]: np.load(f, allow_pickle=False) for d in header["leaves"]}
+        if f.tell() != len(payload):
+            raise ValueError(f"{len(payload) - f.tell()} bytes after the last leaf")
+    except Exception as err:  # noqa: BLE001 -- a header that does not describe its leaves
+        raise ArtefactError(what, p, f"cannot be read ({type(err).__name__}: {err}): damaged") from None
+    return RawArtefact(metadata=dict(header.get("metadata", {})), leaves=leaves, payload=payload)
 
 
-def _text(a) -> str | None:
-    a = np.asarray(a)
-    return str(a) if a.dtype.kind == "U" and a.ndim == 0 else None
-
-
-def _check_format(arrays, path, what, format, remedy):
-    noun = what.replace(" ", "-")  # "driver model" -> "a hevjax driver-model file"
-    if FORMAT_KEY not in arrays:
+def _check_format(found, path, what, format, remedy):
+    noun = what.replace(" ", "-")
+    if found is None:
         raise ArtefactError(what, path, f"is not a hevjax {noun} file: no format version (expected {format!r})")
-    found = _text(arrays[FORMAT_KEY])
     if found != format:
         problem = f"has format version {found!r}, expected {format!r}"
-        if found is not None and found.split("/")[0] == format.split("/")[0]:
+        if isinstance(found, str) and found.split("/")[0] == format.split("/")[0]:
             problem += " (written by another version of hevjax)" + (f": {remedy}" if remedy else "")
         else:
             problem += f": not a hevjax {noun} file"
         raise ArtefactError(what, path, problem)
 
 
-def _check_checksum(arrays, path, what):
-    if CHECKSUM_KEY not in arrays:
-        raise ArtefactError(what, path, "has no checksum")
-    if _text(arrays[CHECKSUM_KEY]) != checksum(arrays):
-        raise ArtefactError(what, path, "fails its checksum: the contents changed since it was saved")
+def load_tree(path: "str | os.PathLike", what: str, format: str, schema: Mapping[str, "Field"],
+              skeleton: Callable[[dict, dict], object], *, metadata: Mapping[str, Callable] | None = None,
+              remedy: str = ""):
+    """The pytree of an artefact written by :func:`save_tree`, every check passed: the file
+    (:func:`read_leaves`), ``metadata`` (``{key: check}``, :func:`check_metadata`), the leaves
+    against ``schema`` (:func:`check_arrays`; no leaf outside it), then
+    :func:`equinox.tree_deserialise_leaves` into ``skeleton(metadata, leaves)`` (a tree of
+    placeholders, :func:`placeholder`; see :func:`module_skeleton`), its leaves then made JAX
+    arrays (``jnp.asarray``, as the arrays hevjax computes). Returns ``(tree, metadata, leaves)``."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    p = os.fspath(path)
+    raw = read_leaves(p, what, format, remedy)
+    if metadata is not None:
+        check_metadata(raw.metadata, metadata, p, what)
+    check_arrays(raw.leaves, schema, p, what)
+    extra = [n for n in raw.leaves if n not in schema]
+    if extra:
+        raise ArtefactError(what, p, f"has leaf {extra[0]!r}, expected only {list(schema)}")
+    try:
+        tree = eqx.tree_deserialise_leaves(io.BytesIO(raw.payload), skeleton(raw.metadata, raw.leaves))
+    except Exception as err:  # noqa: BLE001 -- a leaf that does not fit the skeleton
+        raise ArtefactError(what, p, f"does not fit its {what} skeleton ({type(err).__name__}: {err})") from None
+    return jax.tree_util.tree_map(jnp.asarray, tree), raw.metadata, raw.leaves
+
+
+def check_metadata(metadata: Mapping, spec: Mapping[str, Callable], path, what: str) -> None:
+    """Every key of ``spec`` present in ``metadata`` and passing its check (``check(value) ->
+    problem or None``, e.g. :func:`is_text`, :func:`within`, :func:`one_of`)."""
+    for key, check in spec.items():
+        if key not in metadata:
+            raise ArtefactError(what, os.fspath(path), f"has no metadata {key!r}")
+        problem = check(metadata[key])
+        if problem:
+            raise ArtefactError(what, os.fspath(path), f"has metadata {key!r} {problem}")
+
+
+def placeholder(like) -> np.ndarray:
+    """A NumPy array of ``like``'s shape and dtype that takes no memory (a zero-stride view): a
+    skeleton leaf. (Not a ``jax.ShapeDtypeStruct``: JAX would load float64 leaves as float32
+    when x64 is off, and the load would fail where hevjax's own arrays are converted.)"""
+    a = np.asarray(like)
+    return np.lib.stride_tricks.as_strided(np.zeros((), a.dtype), a.shape, (0,) * a.ndim)
+
+
+def module_skeleton(cls, leaves: Mapping[str, np.ndarray], static: Mapping, prefix: str = ""):
+    """An instance of the ``eqx.Module`` class ``cls`` whose array fields are placeholders
+    (:func:`placeholder`) of the named ``leaves`` (``prefix + field``; fields typed as a Module
+    are built the same way, ``field.subfield``) and whose static fields come from ``static``:
+    the ``like`` of :func:`equinox.tree_deserialise_leaves`."""
+    import equinox as eqx
+
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        kind = hints.get(f.name)
+        if f.metadata.get("static", False):
+            kwargs[f.name] = static[f.name]
+        elif isinstance(kind, type) and issubclass(kind, eqx.Module):
+            kwargs[f.name] = module_skeleton(kind, leaves, static, f"{prefix}{f.name}.")
+        else:
+            kwargs[f.name] = placeholder(leaves[prefix + f.name])
+    return cls(**kwargs)
+
+
+def tree_skeleton(template, leaves: Mapping[str, np.ndarray]):
+    """``template`` (any tree of the artefact's structure, e.g. a freshly built module) with each
+    leaf replaced by a placeholder of the file's leaf of the same name."""
+    import jax
+
+    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
+    return jax.tree_util.tree_unflatten(treedef, [placeholder(leaves[leaf_name(path)]) for path, _ in flat])
+
+
+def dict_skeleton(metadata: Mapping, leaves: Mapping[str, np.ndarray]) -> dict:
+    """The skeleton of a flat ``{name: array}`` artefact (a dict pytree)."""
+    return {name: placeholder(a) for name, a in leaves.items()}
+
+
+def static_fields(module) -> dict:
+    """The static fields of an ``eqx.Module`` (the metadata :func:`module_skeleton` needs)."""
+    return {f.name: getattr(module, f.name) for f in dataclasses.fields(module) if f.metadata.get("static", False)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,14 +352,6 @@ def _shape_problem(shape, expected, dims) -> str | None:
     return None
 
 
-def load_npz(path: "str | os.PathLike", what: str, format: str, schema: Mapping[str, Field],
-             remedy: str = "") -> dict[str, np.ndarray]:
-    """:func:`read_npz` then :func:`check_arrays`: the file's arrays, every check passed."""
-    arrays = read_npz(path, what, format, remedy)
-    check_arrays(arrays, schema, path, what)
-    return arrays
-
-
 def check_fingerprint(subject: str, kind: str, recorded: str, actual: str, remedy: str, noun: str = "") -> None:
     """``ValueError`` ``"{subject} {kind} fingerprint {recorded}; this {noun}'s is {actual}: {remedy}"``
     unless ``actual == recorded`` (``noun`` defaults to ``kind``): an artefact made for something else."""
@@ -252,9 +388,25 @@ def one_of(*allowed) -> Callable:
     """A scalar among ``allowed``."""
 
     def check(a):
-        value = a.item()
+        value = np.asarray(a).item()
         if value not in allowed:
             return f"{value!r}, expected one of {list(allowed)!r}"
+        return None
+
+    return check
+
+
+def is_text(a) -> str | None:
+    """A string (fingerprints, names)."""
+    return None if isinstance(a, str) else f"{a!r}, expected a string"
+
+
+def integer(lo=-np.inf, hi=np.inf) -> Callable:
+    """An integer (not a bool) in ``[lo, hi]``."""
+
+    def check(a):
+        if isinstance(a, bool) or not isinstance(a, (int, np.integer)) or not lo <= a <= hi:
+            return f"{a!r}, expected an integer in [{lo}, {hi}]"
         return None
 
     return check

@@ -7,7 +7,7 @@ Compiled programs go to its ``xla/`` subfolder. The ``hevjax`` command and the s
 ``hevjax --no-compilation-cache``) switches it off; ``hevjax cache clear`` empties it. Library
 users opt in with one call, :func:`enable_compilation_cache`.
 
-Derived artefacts are small ``.npz`` files keyed by a fingerprint of everything they depend on
+Derived artefacts are small artefact files (:mod:`hevjax._artefact`) keyed by a fingerprint of everything they depend on
 (:func:`artefact_path`); a missing, stale or damaged entry is recomputed, never trusted.
 """
 
@@ -154,5 +154,5 @@ def fingerprint_key(*parts) -> str:
 
 
 def artefact_path(kind: str, *parts) -> str:
-    """``<cache_dir>/<kind>-<key>.npz`` for the fingerprint ``parts`` (see :func:`fingerprint_key`)."""
-    return os.path.join(cache_dir(), f"{kind}-{fingerprint_key(*parts)}.npz")
+    """``<cache_dir>/<kind>-<key>.eqx`` for the fingerprint ``parts`` (see :func:`fingerprint_key`)."""
+    return os.path.join(cache_dir(), f"{kind}-{fingerprint_key(*parts)}.eqx")

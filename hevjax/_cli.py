@@ -505,7 +505,7 @@ def _shared_options() -> dict:
                                                                             "configs/strategies.yaml, shipped)")),
         "json": (("--json",), dict(default=None, metavar="FILE", help="write results as JSON to FILE ('-': stdout)")),
         "quiet": (("--quiet",), dict(action="store_true", help="no progress output")),
-        "map": (("--map",), dict(default=None, metavar="MAP", help="SDP map (.npz, from 'hevjax sdp solve') for the "
+        "map": (("--map",), dict(default=None, metavar="MAP", help="SDP map (from 'hevjax sdp solve') for the "
                                  "sdp strategy (default: the cached map of the strategy config, solved on first use)")),
         "resample": (("--resample",), dict(action="store_true", help="resample cycles to the vehicle's time step "
                                                                      "(default: a mismatch is an error)")),
@@ -520,7 +520,7 @@ def _shared_options() -> dict:
         "inner_steps": (("--inner-steps",), dict(type=int, default=8, help="gradient: Adam steps per update")),
         "learning_rate": (("--learning-rate",), dict(type=float, default=0.25, help="gradient: Adam step (scaled "
                                                                                     "coordinates)")),
-        "model": (("--model",), dict(default=None, help="driver model .npz (default: fitted on the shipped cycles)")),
+        "model": (("--model",), dict(default=None, help="driver model file (from 'hevjax cycles model'; default: fitted on the shipped cycles)")),
         "out": (("--out",), dict(required=True, help="output path")),
     }
 
@@ -561,8 +561,8 @@ def _commands() -> tuple:
          (("cycles", random100), *SWEEP[1:], ("strategy_config", {"help": "strategy YAML (the sdp grid and torques)"})),
          [(("--alpha",), dict(default="10", help="comma list of alpha (kg)")),
           (("--beta",), dict(default=_grid_text(BETAS), help="comma list of beta (kg per event)"))]),
-        (("sdp", "solve"), "policy iteration on the (x, v, a, e) grid; writes the map (.npz)", _sdp_solve,
-         ("config", "strategy_config", "model", ("out", {"metavar": "MAP", "help": "output map (.npz)"}),
+        (("sdp", "solve"), "policy iteration on the (x, v, a, e) grid; writes the map (a verified artefact file)", _sdp_solve,
+         ("config", "strategy_config", "model", ("out", {"metavar": "MAP", "help": "output map file (e.g. map.eqx)"}),
           ("json", {"help": "write a summary as JSON to FILE ('-': stdout)"}), "quiet"),
          [(("--alpha",), dict(type=float, default=None, help="terminal SOC weight, kg (default: strategy config)")),
           (("--beta",), dict(type=float, default=None, help="engine-event cost, kg per event (default: config)")),
@@ -582,8 +582,8 @@ def _commands() -> tuple:
           (("--seed",), dict(type=int, default=0)),
           (("--kind",), dict(default="all", choices=("all", "urban", "suburban", "mixed"),
                              help="one kind, or 'all': the random100 mix"))]),
-        (("cycles", "model"), "fit the driver's Markov model and save it (.npz)", _cycles_model,
-         (("cycles", {"help": "reference cycles (default: every shipped cycle)"}), ("out", {"help": "output .npz"}),
+        (("cycles", "model"), "fit the driver's Markov model and save it (a verified artefact file)", _cycles_model,
+         (("cycles", {"help": "reference cycles (default: every shipped cycle)"}), ("out", {"help": "output file (e.g. driver.eqx)"}),
           "json", "quiet"), []),
         (("cache", "info"), "where the cache is and what it holds", _cache_info, ("json",), []),
         (("cache", "clear"), "delete cached compiled programs and/or derived artefacts", _cache_clear, ("json",),

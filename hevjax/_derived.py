@@ -1,7 +1,7 @@
 """Derived artefacts computed once and cached like the SDP map: the fitted driver model,
 ECMS's equivalence factor s0 and PMP's co-states per cycle.
 
-Each entry is a verified ``.npz`` (:mod:`hevjax._artefact`) in :func:`hevjax.cache_dir`, named by
+Each entry is a verified artefact (:mod:`hevjax._artefact`) in :func:`hevjax.cache_dir`, named by
 a fingerprint of everything it is computed from (the vehicle's arrays, the cycles' samples, the
 method's settings and a format version). A damaged entry is a miss with a
 :class:`~hevjax.CacheWarning`, a stale one a quiet miss; either way it is recomputed and
@@ -17,14 +17,14 @@ import warnings
 
 import numpy as np
 
-from ._artefact import BOOL, FLOAT, ArtefactError, CacheWarning, Field, load_npz, save_npz, warn_invalid_cache
+from ._artefact import BOOL, FLOAT, ArtefactError, CacheWarning, Field, dict_skeleton, load_tree, save_tree, warn_invalid_cache
 from ._cache import artefact_path
 from ._results import PMPSolution
 
-ECMS_FACTOR_FORMAT = "hevjax.EcmsFactor/1"  # bump when PMP's method or defaults change its result
+ECMS_FACTOR_FORMAT = "hevjax.EcmsFactor/2"  # bump when PMP's method or defaults change its result
 _ECMS_FACTOR_SCHEMA = {"s0": Field(FLOAT, (), finite=True), "reachable_cycles": Field(FLOAT, ())}
 DRIVER_MODEL_METHOD = "fit_driver_model/defaults/1"  # bump when the fit's method or defaults change
-PMP_COSTATE_FORMAT = "hevjax.PmpCostates/1"  # bump when pmp_solve's method changes its result
+PMP_COSTATE_FORMAT = "hevjax.PmpCostates/2"  # bump when pmp_solve's method changes its result
 _PMP_FIELDS = tuple(f.name for f in dataclasses.fields(PMPSolution))
 _PMP_FLAGS = ("reachable", "converged")
 
@@ -74,7 +74,7 @@ def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool 
     path = artefact_path("ecms-s0", ECMS_FACTOR_FORMAT, fingerprint(params), cycles_fingerprint(cycles))
     if os.path.exists(path):
         try:
-            a = load_npz(path, "ECMS factor", ECMS_FACTOR_FORMAT, _ECMS_FACTOR_SCHEMA)
+            a, _, _ = load_tree(path, "ECMS factor", ECMS_FACTOR_FORMAT, _ECMS_FACTOR_SCHEMA, dict_skeleton)
             return float(a["s0"]), path, True
         except ArtefactError as err:
             warn_invalid_cache(err, "solving PMP again")
@@ -86,8 +86,8 @@ def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool 
         raise ValueError(f"ECMS factor: the target SOC is reachable by PMP on none of the {len(cycles)} reference "
                          "cycles; allowed: cycles on which PMP reaches the target (or give s0 in the strategy config)")
     s0 = float(np.mean(r.equivalence_factor[ok]))
-    _store(path, "ECMS factor", lambda p: save_npz(p, ECMS_FACTOR_FORMAT,
-                                                    {"s0": np.float64(s0), "reachable_cycles": np.float64(ok.sum())}))
+    _store(path, "ECMS factor", lambda p: save_tree(p, ECMS_FACTOR_FORMAT, {"s0": np.float64(s0),
+                                                                           "reachable_cycles": np.float64(ok.sum())}))
     return s0, path, False
 
 
@@ -114,12 +114,11 @@ def cached_pmp_solve(params, cycles: list, progress=None, **options):
     schema = {k: Field(BOOL if k in _PMP_FLAGS else FLOAT, (n,), finite=k not in _PMP_FLAGS) for k in _PMP_FIELDS}
     if os.path.exists(path):
         try:
-            a = load_npz(path, "PMP co-states", PMP_COSTATE_FORMAT, schema)
+            a, _, _ = load_tree(path, "PMP co-states", PMP_COSTATE_FORMAT, schema, dict_skeleton)
             return PMPSolution(**{k: np.asarray(a[k]) for k in _PMP_FIELDS}), path, True
         except ArtefactError as err:
             warn_invalid_cache(err, "solving PMP again")
     r = pmp_solve(params, cycles, progress=progress, threads=threads, **options)
-    _store(path, "PMP co-states", lambda p: save_npz(p, PMP_COSTATE_FORMAT,
-                                                      {k: np.asarray(getattr(r, k), bool if k in _PMP_FLAGS else np.float64)
-                                                                     for k in _PMP_FIELDS}))
+    _store(path, "PMP co-states", lambda p: save_tree(p, PMP_COSTATE_FORMAT, {
+        k: np.asarray(getattr(r, k), bool if k in _PMP_FLAGS else np.float64) for k in _PMP_FIELDS}))
     return r, path, False

@@ -28,7 +28,6 @@ The model is one ``eqx.Module`` of arrays, saved and loaded with its grids
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 
@@ -38,7 +37,7 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._artefact import FLOAT, INT, Field, increasing, load_npz, save_npz, within
+from ._artefact import FLOAT, INT, Field, increasing, load_tree, module_skeleton, save_tree, within
 
 KMH = 1 / 3.6
 
@@ -173,13 +172,13 @@ def fit_driver_model(cycles, speed_grid=None, acceleration_grid=None, *, min_cou
 
 
 
-DRIVER_MODEL_FORMAT = "hevjax.DriverModel/2"  # /2: a content checksum
+DRIVER_MODEL_FORMAT = "hevjax.DriverModel/3"  # /2: a content checksum; /3: a pytree artefact
 
 
 def save_driver_model(model: DriverModel, path: "str | os.PathLike") -> None:
-    """Save to ``.npz`` (atomically, with a content checksum: :func:`hevjax._artefact.save_npz`):
-    every array of the model with its grids."""
-    save_npz(path, DRIVER_MODEL_FORMAT, {f.name: getattr(model, f.name) for f in dataclasses.fields(model)})
+    """Save (atomically, with a checksum: :func:`hevjax._artefact.save_tree`): every array of the
+    model with its grids."""
+    save_tree(path, DRIVER_MODEL_FORMAT, model)
 
 
 def _spans_zero(a) -> str | None:
@@ -187,7 +186,7 @@ def _spans_zero(a) -> str | None:
 
 
 _PROBABILITY = within(0.0, 1.0)
-DRIVER_MODEL_SCHEMA = {  # what load_driver_model checks, in this order (the arrays of DriverModel)
+DRIVER_MODEL_SCHEMA = {  # what load_driver_model checks, in this order (the leaves of DriverModel)
     "speed": Field(FLOAT, ("nv",), finite=True, check=increasing),
     "acceleration": Field(FLOAT, ("na",), finite=True, check=lambda a: increasing(a) or _spans_zero(a)),
     "mean": Field(FLOAT, ("nv", "na"), finite=True),
@@ -212,9 +211,10 @@ def load_driver_model(path: "str | os.PathLike") -> DriverModel:
     and a shape ``(len(speed), len(acceleration))``: the grids strictly increasing (the
     accelerations around 0), means finite, standard deviations, the launch spread and the time
     step finite and ``> 0``, counts and radii ``>= 0``, probabilities in ``[0, 1]``."""
-    f = load_npz(path, "driver model", DRIVER_MODEL_FORMAT, DRIVER_MODEL_SCHEMA,
-                 remedy="fit the model again (hevjax cycles model)")
-    return DriverModel(**{name: jnp.asarray(f[name]) for name in DRIVER_MODEL_SCHEMA})
+    model, _, _ = load_tree(path, "driver model", DRIVER_MODEL_FORMAT, DRIVER_MODEL_SCHEMA,
+                            lambda meta, leaves: module_skeleton(DriverModel, leaves, meta),
+                            remedy="fit the model again (hevjax cycles model)")
+    return model
 
 
 def describe(model: DriverModel) -> dict:

@@ -44,8 +44,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._cache import cache_dir  # noqa: F401 -- where solved maps are cached (re-exported)
-from ._artefact import (BOOL, FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_fingerprint, increasing,
-                        load_npz, one_of, save_npz, warn_invalid_cache, within)
+from ._artefact import (BOOL, FLOAT, INT, ArtefactError, CacheWarning, Field, check_fingerprint, increasing, integer,
+                        is_text, load_tree, module_skeleton, one_of, save_tree, static_fields, warn_invalid_cache,
+                        within)
 from ._control import AbstractController, admissible, enforce
 from ._limits import check_memory, sdp_memory_bytes
 from ._markov import DriverModel
@@ -63,7 +64,7 @@ from ._powertrain import (
     step,
 )
 
-MAP_FORMAT = "hevjax.SDPMap/3"  # /2: the candidates include the exact-demand torque; /3: a content checksum
+MAP_FORMAT = "hevjax.SDPMap/4"  # /2: exact-demand torque candidate; /3: a checksum; /4: a pytree artefact
 SDP_EVALUATION = "krylov"  # policy evaluation of sdp_solve (hevjax._policy_iteration.EVALUATIONS)
 SDP_KRYLOV_RESTART = 30  # "krylov": Krylov dimension of one GMRES cycle in a policy evaluation
 SDP_KRYLOV_CYCLES = 20  # "krylov": GMRES cycles at most per evaluation
@@ -502,22 +503,16 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
 
 
 def save_sdp_map(sdp_map: SDPMap, path: "str | os.PathLike") -> None:
-    """Write the map (``.npz``, atomically, with a content checksum: :func:`hevjax._artefact.save_npz`)
-    with its grids, alpha, beta and fingerprints."""
-    arrays = dict(soc=sdp_map.grid.soc, speed=sdp_map.grid.speed, acceleration=sdp_map.grid.acceleration,
-                  engine_on=sdp_map.engine_on, engine_torque=sdp_map.engine_torque, cost_to_go=sdp_map.cost_to_go,
-                  fallback=sdp_map.fallback, alpha=sdp_map.alpha, beta=sdp_map.beta, result=sdp_map.result,
-                  iterations=sdp_map.iterations, improvement_history=sdp_map.improvement_history,
-                  n_torques=sdp_map.n_torques, vehicle_fingerprint=sdp_map.vehicle_fingerprint,
-                  model_fingerprint=sdp_map.model_fingerprint)
-    save_npz(path, MAP_FORMAT, arrays)
+    """Write the map (atomically, with a checksum: :func:`hevjax._artefact.save_tree`): its
+    arrays, and its static fields (``n_torques``, the fingerprints) as metadata."""
+    save_tree(path, MAP_FORMAT, sdp_map, static_fields(sdp_map))
 
 
 _STATE = ("nx", "nv", "na", 2)
-MAP_SCHEMA = {  # what load_sdp_map checks, in this order (the arrays of SDPMap)
-    "soc": Field(FLOAT, ("nx",), finite=True, check=increasing),
-    "speed": Field(FLOAT, ("nv",), finite=True, check=increasing),
-    "acceleration": Field(FLOAT, ("na",), finite=True, check=increasing),
+MAP_SCHEMA = {  # what load_sdp_map checks, in this order (the leaves of SDPMap)
+    "grid.soc": Field(FLOAT, ("nx",), finite=True, check=increasing),
+    "grid.speed": Field(FLOAT, ("nv",), finite=True, check=increasing),
+    "grid.acceleration": Field(FLOAT, ("na",), finite=True, check=increasing),
     "engine_on": Field(BOOL, _STATE),
     "engine_torque": Field(FLOAT, _STATE, finite=True, check=within(0.0)),
     "cost_to_go": Field(FLOAT, _STATE),  # finite unless result is NOT_FINITE: checked in load_sdp_map
@@ -527,10 +522,8 @@ MAP_SCHEMA = {  # what load_sdp_map checks, in this order (the arrays of SDPMap)
     "result": Field(INT, (), check=one_of(*(int(r) for r in PIResult))),
     "iterations": Field(INT, (), check=within(0)),
     "improvement_history": Field(FLOAT, ("max_iterations",)),  # nan past the iterations
-    "n_torques": Field(INT, (), check=within(1)),
-    "vehicle_fingerprint": Field(STR),
-    "model_fingerprint": Field(STR),
 }
+MAP_METADATA = {"n_torques": integer(1), "vehicle_fingerprint": is_text, "model_fingerprint": is_text}
 
 
 def load_sdp_map(path: "str | os.PathLike", params=None, model: DriverModel | None = None) -> SDPMap:
@@ -539,23 +532,17 @@ def load_sdp_map(path: "str | os.PathLike", params=None, model: DriverModel | No
 
     Verified first (``ValueError`` naming the file and the problem, see
     :mod:`hevjax._artefact`): the file reads, its format is :data:`MAP_FORMAT` (older maps:
-    re-solve), its checksum matches, and every array of :data:`MAP_SCHEMA` is present with its
-    dtype and a shape consistent with the grids (``(len(soc), len(speed), len(acceleration), 2)``),
+    re-solve), its checksum matches, its metadata (:data:`MAP_METADATA`) is valid, and every leaf
+    of :data:`MAP_SCHEMA` is present with its dtype and a shape consistent with the grids (``(len(soc), len(speed), len(acceleration), 2)``),
     the grids strictly increasing, the torques finite and ``>= 0``, and the cost-to-go finite
     unless the solver's ``result`` says it is not (:attr:`PIResult.NOT_FINITE`)."""
     p = os.fspath(path)
-    f = load_npz(p, "SDP map", MAP_FORMAT, MAP_SCHEMA, remedy="re-solve the map (hevjax sdp solve)")
+    m, _, f = load_tree(p, "SDP map", MAP_FORMAT, MAP_SCHEMA, lambda meta, leaves: module_skeleton(SDPMap, leaves, meta),
+                        metadata=MAP_METADATA, remedy="re-solve the map (hevjax sdp solve)")
     bad = int(np.size(f["cost_to_go"]) - np.count_nonzero(np.isfinite(f["cost_to_go"])))
     if bad and int(f["result"]) != PIResult.NOT_FINITE:
         raise ArtefactError("SDP map", p, f"has {bad} non-finite value{'s' if bad > 1 else ''} in array "
                                           f"'cost_to_go' (result {PIResult.describe(f['result'])!r})")
-    j = jnp.asarray
-    m = SDPMap(grid=SDPGrid(soc=j(f["soc"]), speed=j(f["speed"]), acceleration=j(f["acceleration"])),
-               engine_on=j(f["engine_on"]), engine_torque=j(f["engine_torque"]), cost_to_go=j(f["cost_to_go"]),
-               fallback=j(f["fallback"]), alpha=j(f["alpha"]), beta=j(f["beta"]), result=j(f["result"]),
-               iterations=j(f["iterations"]), improvement_history=j(f["improvement_history"]),
-               n_torques=int(f["n_torques"]), vehicle_fingerprint=str(f["vehicle_fingerprint"]),
-               model_fingerprint=str(f["model_fingerprint"]))
     if params is not None:
         m.check(params, model)
     return m
@@ -585,7 +572,7 @@ def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress
         from ._generate import reference_driver_model
 
         model = reference_driver_model()
-    path = os.path.join(cache_dir(), f"sdp-{_map_cache_key(params, spec, model)}.npz")
+    path = os.path.join(cache_dir(), f"sdp-{_map_cache_key(params, spec, model)}.eqx")
     if os.path.exists(path):
         try:
             m = load_sdp_map(path)

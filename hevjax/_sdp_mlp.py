@@ -41,13 +41,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._artefact import (FLOAT, INT, STR, ArtefactError, CacheWarning, Field, check_arrays, check_fingerprint, load_npz,
-                        one_of, save_npz, warn_invalid_cache, within)
+from ._artefact import (FLOAT, ArtefactError, CacheWarning, Field, check_fingerprint, check_metadata, integer, is_text,
+                        load_tree, one_of, read_leaves, save_tree, static_fields, tree_skeleton, warn_invalid_cache,
+                        within)
 from ._control import AbstractController, enforce
 from ._powertrain import Control, engine_max_torque, engine_speed, grid_demand, wheel_demand
 from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint
 
-POLICY_FORMAT = "hevjax.SDPPolicy/2"  # /2: a content checksum
+POLICY_FORMAT = "hevjax.SDPPolicy/3"  # /2: a content checksum; /3: a pytree artefact
 VISIT_SEED = 1  # seed of the cycles whose visited states weight the training (random100 uses 0)
 _ACTIVATIONS = {"tanh": jax.nn.tanh, "gelu": jax.nn.gelu, "relu": jax.nn.relu, "silu": jax.nn.silu}
 _TORQUE_MODES = ("newton_metre", "fraction")
@@ -474,82 +475,73 @@ def size_report(policy: SDPPolicy, sdp_map: SDPMap) -> dict:
 
 
 def save_sdp_policy(policy: SDPPolicy, path: "str | os.PathLike", info: dict | None = None) -> None:
-    """Write the policy (``.npz``, atomically, with a content checksum:
-    :func:`hevjax._artefact.save_npz`): the weights at their dtype, the layer sizes, the
-    activation, the torque mode, ``n_torques``, the fingerprints, and ``info`` (JSON)."""
+    """Write the policy (atomically, with a checksum: :func:`hevjax._artefact.save_tree`): the
+    weights at their dtype, and as metadata the number of layers, the activation, the torque
+    mode, ``n_torques``, the fingerprints and ``info`` (a JSON object)."""
     net = policy.net
-    arrays = {"n_layers": len(net.layers), "activation": net.activation, "torque_mode": net.torque_mode,
-              "n_torques": policy.n_torques, "vehicle_fingerprint": policy.vehicle_fingerprint,
-              "model_fingerprint": policy.model_fingerprint, "map_fingerprint": policy.map_fingerprint,
-              "info_json": json.dumps(info or {}), "lo": net.lo, "hi": net.hi, "torque_scale": net.torque_scale}
-    for i, layer in enumerate(net.layers):
-        arrays[f"layer{i}_weight"] = layer.weight
-        arrays[f"layer{i}_bias"] = layer.bias
-    save_npz(path, POLICY_FORMAT, arrays)
+    save_tree(path, POLICY_FORMAT, policy, dict(static_fields(policy), n_layers=len(net.layers),
+                                                activation=net.activation, torque_mode=net.torque_mode,
+                                                info=json.loads(json.dumps(info or {}))))
 
 
 def _json_object(a) -> str | None:
-    try:
-        ok = isinstance(json.loads(str(a)), dict)
-    except ValueError:
-        ok = False
-    return None if ok else "that is not a JSON object"
+    return None if isinstance(a, dict) else f"{a!r}, expected a JSON object"
 
 
-_POLICY_SCHEMA = {  # what _read checks first (the layers follow from n_layers)
-    "n_layers": Field(INT, (), check=within(1, 64)),
-    "activation": Field(STR, (), check=one_of(*_ACTIVATIONS)),
-    "torque_mode": Field(STR, (), check=one_of(*_TORQUE_MODES)),
-    "n_torques": Field(INT, (), check=within(1)),
-    "vehicle_fingerprint": Field(STR),
-    "model_fingerprint": Field(STR),
-    "map_fingerprint": Field(STR),
-    "info_json": Field(STR, (), check=_json_object),
-    "lo": Field(FLOAT, (3,), finite=True),
-    "hi": Field(FLOAT, (3,), finite=True),
-    "torque_scale": Field(FLOAT, (), finite=True, check=within(0.0, open_lo=True)),
+_POLICY_METADATA = {  # what _read checks first (the layers follow from n_layers)
+    "n_layers": integer(1, 64),
+    "activation": one_of(*_ACTIVATIONS),
+    "torque_mode": one_of(*_TORQUE_MODES),
+    "n_torques": integer(1),
+    "vehicle_fingerprint": is_text,
+    "model_fingerprint": is_text,
+    "map_fingerprint": is_text,
+    "info": _json_object,
 }
 
 
-def _layer_schema(n_layers: int) -> dict:
+def _policy_schema(n_layers: int) -> dict:
     """Layer ``i``: weight ``(w{i+1}, w{i})`` and bias ``(w{i+1},)``, finite, with ``w0 = 4``
-    inputs and ``2`` outputs of the last layer: the shapes chain."""
+    inputs and ``2`` outputs of the last layer: the shapes chain; then the input bounds and the
+    torque scale."""
     width = lambda i: 4 if i == 0 else 2 if i == n_layers else f"w{i}"  # noqa: E731
     schema = {}
     for i in range(n_layers):
-        schema[f"layer{i}_weight"] = Field(FLOAT, (width(i + 1), width(i)), finite=True)
-        schema[f"layer{i}_bias"] = Field(FLOAT, (width(i + 1),), finite=True)
-    return schema
+        schema[f"net.layers[{i}].weight"] = Field(FLOAT, (width(i + 1), width(i)), finite=True)
+        schema[f"net.layers[{i}].bias"] = Field(FLOAT, (width(i + 1),), finite=True)
+    return dict(schema, **{"net.lo": Field(FLOAT, (3,), finite=True), "net.hi": Field(FLOAT, (3,), finite=True),
+                           "net.torque_scale": Field(FLOAT, (), finite=True, check=within(0.0, open_lo=True))})
 
 
-def _read(path):
-    """The verified arrays of a policy file (``ValueError`` naming the file and the problem):
-    readable, format :data:`POLICY_FORMAT`, checksum, the settings, ``lo < hi`` and the layers'
-    finite weights with chaining shapes."""
+def _policy_skeleton(meta, leaves) -> SDPPolicy:
+    hidden = [leaves[f"net.layers[{i}].weight"].shape[0] for i in range(meta["n_layers"] - 1)]
+    dtype = leaves["net.layers[0].weight"].dtype
+    net = PolicyNet.create(jax.random.PRNGKey(0), np.zeros(3), np.ones(3), 1.0, hidden=hidden,
+                           activation=meta["activation"], torque_mode=meta["torque_mode"], dtype=dtype)
+    statics = {f: meta[f] for f in ("n_torques", "vehicle_fingerprint", "model_fingerprint", "map_fingerprint")}
+    return tree_skeleton(SDPPolicy(net=net, **statics), leaves)
+
+
+def _read(path) -> tuple[SDPPolicy, dict]:
+    """The verified policy and metadata of a policy file (``ValueError`` naming the file and the
+    problem): readable, format :data:`POLICY_FORMAT`, checksum, the metadata, the layers' finite
+    weights with chaining shapes, ``lo < hi``."""
     p = os.fspath(path)
-    f = load_npz(p, "SDP policy", POLICY_FORMAT, _POLICY_SCHEMA, remedy="refit the policy (fit_sdp_policy)")
-    check_arrays(f, _layer_schema(int(f["n_layers"])), p, "SDP policy")
-    if not np.all(f["lo"] < f["hi"]):
-        raise ArtefactError("SDP policy", p, f"has input bounds lo {f['lo'].tolist()} not below hi "
-                                             f"{f['hi'].tolist()}")
-    return f
+    raw = read_leaves(p, "SDP policy", POLICY_FORMAT, remedy="refit the policy (fit_sdp_policy)")
+    check_metadata(raw.metadata, _POLICY_METADATA, p, "SDP policy")
+    policy, meta, f = load_tree(p, "SDP policy", POLICY_FORMAT, _policy_schema(raw.metadata["n_layers"]),
+                                _policy_skeleton, remedy="refit the policy (fit_sdp_policy)")
+    if not np.all(f["net.lo"] < f["net.hi"]):
+        raise ArtefactError("SDP policy", p, f"has input bounds lo {f['net.lo'].tolist()} not below hi "
+                                             f"{f['net.hi'].tolist()}")
+    return policy, meta
 
 
 def load_sdp_policy(path: "str | os.PathLike", params=None, model=None, sdp_map: SDPMap | None = None) -> SDPPolicy:
     """Read a policy written by :func:`save_sdp_policy`; with ``params`` (``model``, ``sdp_map``)
     it must have been fitted for them (``ValueError`` naming the mismatch otherwise).
     The file is verified first (see :func:`_read` and :mod:`hevjax._artefact`)."""
-    f = _read(path)
-    layers = []
-    for i in range(int(f["n_layers"])):
-        w, b = jnp.asarray(f[f"layer{i}_weight"]), jnp.asarray(f[f"layer{i}_bias"])
-        layer = eqx.nn.Linear(w.shape[1], w.shape[0], key=jax.random.PRNGKey(0), dtype=w.dtype)
-        layers.append(eqx.tree_at(lambda lin: (lin.weight, lin.bias), layer, (w, b)))
-    net = PolicyNet(layers=tuple(layers), lo=jnp.asarray(f["lo"]), hi=jnp.asarray(f["hi"]),
-                    torque_scale=jnp.asarray(f["torque_scale"]), activation=str(f["activation"]),
-                    torque_mode=str(f["torque_mode"]))
-    policy = SDPPolicy(net=net, n_torques=int(f["n_torques"]), vehicle_fingerprint=str(f["vehicle_fingerprint"]),
-                       model_fingerprint=str(f["model_fingerprint"]), map_fingerprint=str(f["map_fingerprint"]))
+    policy, _ = _read(path)
     if params is not None:
         policy.check(params, model, sdp_map)
     return policy
@@ -558,7 +550,7 @@ def load_sdp_policy(path: "str | os.PathLike", params=None, model=None, sdp_map:
 def read_policy_info(path: "str | os.PathLike") -> dict:
     """The ``info`` dict saved with a policy (training time, losses, agreement, settings);
     the file is verified as by :func:`load_sdp_policy`."""
-    return json.loads(str(_read(path)["info_json"]))
+    return _read(path)[1]["info"]
 
 
 def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None, model=None,
@@ -582,7 +574,7 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
         lambda it, imp: progress(f"policy iteration {int(it)}, cost improvement {float(imp):.2e} kg")))
     key = hashlib.sha256(repr((POLICY_FORMAT, m.vehicle_fingerprint, m.model_fingerprint, map_fingerprint(m),
                                dataclasses.astuple(training))).encode()).hexdigest()[:16]
-    path = os.path.join(cache_dir(), f"sdp-mlp-{key}.npz")
+    path = os.path.join(cache_dir(), f"sdp-mlp-{key}.eqx")
     if os.path.exists(path):
         try:
             policy = load_sdp_policy(path)

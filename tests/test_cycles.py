@@ -111,17 +111,17 @@ def test_driver_model_fit(model):
 
 
 def test_driver_model_save_load(tmp_path, model):
-    path = tmp_path / "driver.npz"
+    path = tmp_path / "driver.eqx"
     hevjax.save_driver_model(model, path)
     back = hevjax.load_driver_model(path)
     for x, y in zip(jax.tree_util.tree_leaves(model), jax.tree_util.tree_leaves(back)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     bad = tmp_path / "bad.npz"
     np.savez(bad, x=np.zeros(3))
-    with pytest.raises(ValueError, match="not a hevjax driver-model file"):
+    with pytest.raises(ValueError, match="is an .npz archive, not a hevjax driver-model file"):
         hevjax.load_driver_model(bad)
     with pytest.raises(ValueError, match="cannot be read"):
-        hevjax.load_driver_model(tmp_path / "missing.npz")
+        hevjax.load_driver_model(tmp_path / "missing.eqx")
 
 
 @pytest.mark.parametrize("kwargs, message", [

@@ -183,7 +183,7 @@ def test_cli_corrupt_cached_map_is_resolved_and_map_option_names_it(tmp_path, mo
     cfg = _small_sdp_config(tmp_path)
     args = ["simulate", "--strategy", "sdp", "--cycles", "nedc", "--strategy-config", str(cfg), "--quiet"]
     assert main(args) == 0
-    (entry,) = (tmp_path / "cache").glob("sdp-*.npz")
+    (entry,) = (tmp_path / "cache").glob("sdp-*.eqx")
     entry.write_bytes(entry.read_bytes()[: entry.stat().st_size // 2])  # truncated
     capsys.readouterr()
     assert main(args) == 0

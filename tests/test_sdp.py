@@ -250,7 +250,7 @@ def test_sdp_keeps_soc_in_window(params, small_maps):
 
 def test_map_save_load_is_bit_identical_and_checks_the_vehicle(params, small, small_maps, tmp_path):
     m = small_maps[0][1]
-    path = tmp_path / "map.npz"
+    path = tmp_path / "map.eqx"
     hevjax.save_sdp_map(m, path)
     back = hevjax.load_sdp_map(path, params, small[1])
     cycles = hevjax.load_cycles("nedc")
@@ -267,9 +267,9 @@ def test_map_save_load_is_bit_identical_and_checks_the_vehicle(params, small, sm
     other_model = hevjax.fit_driver_model(hevjax.load_cycles("nedc,udds,wltc_class3b"))
     with pytest.raises(ValueError, match="SDP map solved for driver model fingerprint"):
         hevjax.load_sdp_map(path, params, other_model)
-    bad = tmp_path / "bad.npz"
+    bad = tmp_path / "bad.eqx"
     bad.write_bytes(b"not a map")
-    with pytest.raises(ValueError, match="bad.npz' cannot be read"):
+    with pytest.raises(ValueError, match="bad.eqx' cannot be read"):
         hevjax.load_sdp_map(bad)
 
 

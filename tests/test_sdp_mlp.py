@@ -93,7 +93,7 @@ def test_save_load_round_trip_gives_identical_simulation(params, small_map, fitt
     policy, info = fitted
     if dtype == "float16":
         policy, info = mlp.fit_sdp_policy(small_map, params, hidden=(16,), steps=200, batch=512, dtype=dtype)
-    path = tmp_path / "policy.npz"
+    path = tmp_path / "policy.eqx"
     mlp.save_sdp_policy(policy, path, info)
     back = mlp.load_sdp_policy(path, params, hevjax.reference_driver_model(), small_map)
     assert back.net.layers[0].weight.dtype == jnp.dtype(dtype)
@@ -108,7 +108,7 @@ def test_save_load_round_trip_gives_identical_simulation(params, small_map, fitt
 
 def test_load_checks_the_fingerprints(params, small_map, fitted, tmp_path):
     policy, _ = fitted
-    path = tmp_path / "policy.npz"
+    path = tmp_path / "policy.eqx"
     mlp.save_sdp_policy(policy, path)
     heavier = eqx.tree_at(lambda p: p.chassis.mass, params, params.chassis.mass + 100.0)
     with pytest.raises(ValueError, match=r"SDP policy fitted for vehicle fingerprint [0-9a-f]{16}; this vehicle's "
@@ -120,9 +120,9 @@ def test_load_checks_the_fingerprints(params, small_map, fitted, tmp_path):
     other_map = eqx.tree_at(lambda m: m.engine_torque, small_map, small_map.engine_torque * 0.5)
     with pytest.raises(ValueError, match=r"SDP policy fitted to map fingerprint [0-9a-f]{16}; this map's is"):
         mlp.load_sdp_policy(path, params, sdp_map=other_map)
-    bad = tmp_path / "bad.npz"
+    bad = tmp_path / "bad.eqx"
     bad.write_bytes(b"not a policy")
-    with pytest.raises(ValueError, match="bad.npz' cannot be read"):
+    with pytest.raises(ValueError, match="bad.eqx' cannot be read"):
         mlp.load_sdp_policy(bad)
     with pytest.raises(ValueError, match="map solved for vehicle fingerprint"):
         mlp.fit_sdp_policy(small_map, heavier, steps=1)
