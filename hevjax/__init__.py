@@ -7,7 +7,11 @@ from ._runtime import configure_xla_cpu as _configure_xla_cpu
 
 _configure_xla_cpu()  # before any JAX computation starts the CPU backend (hevjax._runtime)
 
-from ._calibrate import (
+from ._moved import install as _install_old_paths, old_module as _old_module
+
+_install_old_paths()  # hevjax._sdp and the other flat paths of earlier versions still import
+
+from .strategies._calibrate import (
     GradientCalibration,
     calibrate_ecms_gradient,
     calibrate_heuristic_gradient,
@@ -27,7 +31,7 @@ from ._cache import (
     enable_compilation_cache,
 )
 from ._derived import cached_driver_model, cached_ecms_factor, cached_pmp_solve
-from ._config import (
+from .model._config import (
     PlausibilityWarning,
     VehicleSpec,
     default_config_path,
@@ -35,21 +39,12 @@ from ._config import (
     load_strategy_config,
     plausibility_errors,
 )
-from ._control import AbstractController, EngineConstraint, Heuristic, Thermal, enforce, least_unmet
-from ._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
-from ._optimal import (
-    ECMS,
-    PMP,
-    Replay,
-    default_ecms_factor,
-    dp_controls,
-    dp_solve_cycles,
-    vehicle_dp_model,
-    equivalence_factor,
-    match_psi,
-    pmp_solve,
-)
-from ._cycles import (
+from .strategies._control import AbstractController, EngineConstraint, Heuristic, Thermal, enforce, least_unmet
+from .strategies._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
+from .strategies._ecms import ECMS, default_ecms_factor, match_psi
+from .strategies._pmp import PMP, equivalence_factor, pmp_solve
+from .strategies._vehicle_dp import Replay, dp_controls, dp_solve_cycles, vehicle_dp_model
+from .cycles._cycles import (
     Cycle,
     CycleBatch,
     batch_cycles,
@@ -66,7 +61,7 @@ from ._cycles import (
     resample_cycle,
     shipped_cycles,
 )
-from ._generate import (
+from .cycles._generate import (
     RANDOM100_MIX,
     RANDOM100_SEED,
     Plausibility,
@@ -81,9 +76,9 @@ from ._generate import (
     sample_traces,
     write_cycle_set,
 )
-from ._markov import DriverModel, fit_driver_model, load_driver_model, save_driver_model
-from ._markov import describe as describe_driver_model
-from ._policy_iteration import (
+from .cycles._markov import DriverModel, fit_driver_model, load_driver_model, save_driver_model
+from .cycles._markov import describe as describe_driver_model
+from .solvers._policy_iteration import (
     AbstractMDP,
     PIResult,
     PISolution,
@@ -92,7 +87,7 @@ from ._policy_iteration import (
     evaluate_policy_krylov,
     policy_iteration,
 )
-from ._sdp import (
+from .strategies._sdp import (
     SDP,
     SDP_GMRES_CYCLES,
     SDP_GMRES_RESTART,
@@ -108,9 +103,18 @@ from ._sdp import (
     sdp_policy_iteration,
     sdp_solve,
 )
-from ._sdp import stage_tables as sdp_stage_tables
-from ._params import Battery, Chassis, Engine, Motor, Transmission, VehicleParams, load_vehicle, params_from_spec
-from ._powertrain import (
+from .strategies._sdp import stage_tables as sdp_stage_tables
+from .model._params import (
+    Battery,
+    Chassis,
+    Engine,
+    Motor,
+    Transmission,
+    VehicleParams,
+    load_vehicle,
+    params_from_spec,
+)
+from .model._powertrain import (
     Control,
     Demand,
     DrivePoint,
@@ -154,7 +158,7 @@ from ._simulate import (
     stack_controllers,
     to_numpy,
 )
-from ._sdp_mlp import (
+from .strategies._sdp_mlp import (
     SDPMLP,
     PolicyNet,
     PolicyTraining,
@@ -168,9 +172,9 @@ from ._sdp_mlp import (
     size_report,
     visit_weights,
 )
-from ._sdp_mlp import training_cycles as sdp_policy_training_cycles
+from .strategies._sdp_mlp import training_cycles as sdp_policy_training_cycles
 from ._sharding import device_mesh, resolve_devices
-from ._study import (
+from .study._runs import (
     DEFAULT_COMPARE,
     SOC_BOUND_MARGIN,
     SOC_CORRECTION_OFFSETS,
@@ -182,15 +186,22 @@ from ._study import (
     summarize_runs,
     sweep,
 )
-from ._interp import interp1d, interp2d
+from .model._interp import interp1d, interp2d
 from ._io import save_figure, write_atomic, write_json
-from ._data import read_engine_testpoints
+from .model._data import read_engine_testpoints
 from . import _io
 from ._limits import memory_limit_gb
-from ._validation import engine_fit_report
+from .model._validation import engine_fit_report
 
 __version__ = "0.1.0"
 
 from ._runtime import freeze_imported_objects as _freeze_imported_objects
 
 _freeze_imported_objects()  # last: the objects of the import, out of the collector's reach (hevjax._runtime)
+
+
+def __getattr__(name):  # hevjax._sdp and the other old module paths, as attributes
+    module = _old_module(name)
+    if module is None:
+        raise AttributeError(f"module 'hevjax' has no attribute {name!r}")
+    return module

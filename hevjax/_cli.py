@@ -25,12 +25,12 @@ def _enable_x64():
 
 
 def _run_strategies(args, names, default_cycles):
-    from ._params import load_vehicle
-    from ._study import add_gains, build_strategy, run_strategy
+    from .model._params import load_vehicle
+    from .study._runs import add_gains, build_strategy, run_strategy
 
     import time
 
-    from ._study import strategy_names
+    from .study._runs import strategy_names
 
     log = _log(args)
     bad = [n for n in names if n not in strategy_names()]
@@ -42,7 +42,7 @@ def _run_strategies(args, names, default_cycles):
     params = load_vehicle(args.config)
     cycles = _load_cycles(args, params, default_cycles)
     if getattr(args, "map", None) is not None:
-        from ._sdp import load_sdp_map
+        from .strategies._sdp import load_sdp_map
 
         load_sdp_map(args.map, params)  # verified before any work
     steps = sum(c.n_steps for c in cycles)
@@ -83,7 +83,7 @@ CYCLE_COLUMNS = (("cycle", "name", 28, "<"), ("l/100km", "fuel_l_per_100km", 8, 
 
 
 def _simulate(args) -> int:
-    from ._study import table
+    from .study._runs import table
 
     _, cycles, results = _run_strategies(args, [args.strategy], "wltc_class3b")
     result = dict(vehicle=str(args.config or "scenic (shipped)"), **results[args.strategy])
@@ -93,9 +93,9 @@ def _simulate(args) -> int:
 
 
 def _compare(args) -> int:
-    from ._study import strategy_names, table
+    from .study._runs import strategy_names, table
 
-    from ._study import DEFAULT_COMPARE
+    from .study._runs import DEFAULT_COMPARE
 
     names = [n.strip() for n in (args.strategies or ",".join(DEFAULT_COMPARE)).split(",") if n.strip()]
     if not names:
@@ -145,7 +145,7 @@ def _check_outputs(args, cache: bool = False) -> None:
 def _load_cycles(args, params, default):
     """The cycles of ``--cycles`` (``default`` when the option is not given), checked against the
     vehicle's time step (``--resample``: resampled to it)."""
-    from ._cycles import check_time_step, load_cycles, resample_cycle
+    from .cycles._cycles import check_time_step, load_cycles, resample_cycle
 
     spec = default if args.cycles is None else args.cycles
     if not spec.strip():
@@ -222,8 +222,8 @@ GRADIENT_COLUMNS = (("evals", "strategy_evaluations", 5, "d"), ("wall s", "wall_
 
 
 def _calibrate(args) -> int:
-    from ._params import load_vehicle
-    from ._study import calibrate_ecms
+    from .model._params import load_vehicle
+    from .study._runs import calibrate_ecms
 
     log = _log(args)
     _positive(args.s0, "--s0")
@@ -249,8 +249,8 @@ def _calibrate(args) -> int:
 
 
 def _calibrate_gradient(args, log) -> int:
-    from ._calibrate import calibrate_ecms_gradient
-    from ._params import load_vehicle
+    from .strategies._calibrate import calibrate_ecms_gradient
+    from .model._params import load_vehicle
 
     kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
     if len(kps) != 1 or len(psis) != 1:
@@ -277,9 +277,9 @@ def _calibrate_gradient(args, log) -> int:
 
 
 def _calibrate_heuristic(args) -> int:
-    from ._calibrate import calibrate_heuristic_gradient
-    from ._control import Heuristic
-    from ._params import load_vehicle
+    from .strategies._calibrate import calibrate_heuristic_gradient
+    from .strategies._control import Heuristic
+    from .model._params import load_vehicle
 
     log = _log(args)
     _positive(args.s0, "--s0")
@@ -309,9 +309,9 @@ def _calibrate_heuristic(args) -> int:
 
 
 def _calibrate_sdp(args) -> int:
-    from ._config import load_strategy_config
-    from ._params import load_vehicle
-    from ._study import calibrate_sdp
+    from .model._config import load_strategy_config
+    from .model._params import load_vehicle
+    from .study._runs import calibrate_sdp
 
     log = _log(args)
     alphas, betas = _floats(args.alpha, "--alpha"), _floats(args.beta, "--beta")
@@ -353,7 +353,7 @@ def _log(args):
 
 
 def _cycles_list(args) -> int:
-    from ._cycles import load_random100, reference_cycles
+    from .cycles._cycles import load_random100, reference_cycles
 
     cycles = reference_cycles() + (load_random100() if args.all else [])
     return _print_stats(args, cycles)
@@ -365,7 +365,7 @@ STATS_COLUMNS = (("name", "name", 28, "<"), ("s", "duration_s", 6, ".0f"), ("km"
 
 
 def _print_stats(args, cycles) -> int:
-    from ._cycles import cycle_statistics
+    from .cycles._cycles import cycle_statistics
 
     rows = {c.name: cycle_statistics(c) for c in cycles}
     _emit(args, rows, (STATS_COLUMNS, [dict(r, name=name) for name, r in rows.items()]))
@@ -373,7 +373,7 @@ def _print_stats(args, cycles) -> int:
 
 
 def _cycles_show(args) -> int:
-    from ._cycles import cycle_statistics, load_cycles
+    from .cycles._cycles import cycle_statistics, load_cycles
     from ._io import write_atomic_bytes
 
     _check_outputs(args)
@@ -407,8 +407,8 @@ def _cycles_show(args) -> int:
 
 
 def _cycles_generate(args) -> int:
-    from ._generate import generate_cycles, random100_criteria, reference_driver_model, write_cycle_set
-    from ._markov import load_driver_model
+    from .cycles._generate import generate_cycles, random100_criteria, reference_driver_model, write_cycle_set
+    from .cycles._markov import load_driver_model
 
     log = _log(args)
     if args.n < 1:
@@ -429,9 +429,9 @@ def _cycles_generate(args) -> int:
 
 
 def _cycles_model(args) -> int:
-    from ._cycles import load_cycles
-    from ._generate import reference_driver_model
-    from ._markov import describe, fit_driver_model, save_driver_model
+    from .cycles._cycles import load_cycles
+    from .cycles._generate import reference_driver_model
+    from .cycles._markov import describe, fit_driver_model, save_driver_model
 
     from ._io import check_writable
 
@@ -448,11 +448,11 @@ def _cycles_model(args) -> int:
 def _sdp_solve(args) -> int:
     import time
 
-    from ._config import load_strategy_config
-    from ._markov import load_driver_model
-    from ._params import load_vehicle
-    from ._policy_iteration import PIResult
-    from ._sdp import save_sdp_map, sdp_grid, sdp_solve
+    from .model._config import load_strategy_config
+    from .cycles._markov import load_driver_model
+    from .model._params import load_vehicle
+    from .solvers._policy_iteration import PIResult
+    from .strategies._sdp import save_sdp_map, sdp_grid, sdp_solve
 
     log = _log(args)
     from ._io import check_writable
@@ -531,7 +531,7 @@ SWEEP = ("cycles", "config", "json", "quiet", "resample", "strict")
 
 def _commands() -> tuple:
     """Every command: (path, help, handler, shared options (name or (name, keyword overrides)), own options)."""
-    from ._study import DEFAULT_COMPARE, strategy_names
+    from .study._runs import DEFAULT_COMPARE, strategy_names
     from .study import BETAS, ECMS_KPS
 
     names = strategy_names()
@@ -680,7 +680,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 default_compilation_cache()
             if getattr(args, "strict", False):
-                from ._config import PlausibilityWarning
+                from .model._config import PlausibilityWarning
 
                 warnings.simplefilter("error", PlausibilityWarning)
             return args.func(args)

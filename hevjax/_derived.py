@@ -17,7 +17,17 @@ import warnings
 
 import numpy as np
 
-from ._artefact import BOOL, FLOAT, ArtefactError, CacheWarning, Field, dict_skeleton, load_tree, save_tree, warn_invalid_cache
+from ._artefact import (
+    BOOL,
+    FLOAT,
+    ArtefactError,
+    CacheWarning,
+    Field,
+    dict_skeleton,
+    load_tree,
+    save_tree,
+    warn_invalid_cache,
+)
 from ._cache import artefact_path
 from ._results import PMPSolution
 
@@ -31,7 +41,7 @@ _PMP_FLAGS = ("reachable", "converged")
 
 def cycles_fingerprint(cycles) -> str:
     """Fingerprint of cycles' speed and slope samples and their count (see :func:`hevjax._sdp.fingerprint`)."""
-    from ._sdp import fingerprint
+    from .strategies._sdp import fingerprint
 
     return fingerprint([(np.asarray(c.speed), np.asarray(c.slope)) for c in cycles]) + str(len(cycles))
 
@@ -47,8 +57,8 @@ def _store(path: str, what: str, save) -> None:
 def cached_driver_model(cycles=None):
     """:func:`hevjax.fit_driver_model` on ``cycles`` (default: the reference cycles) with the
     default grids, cached. Returns ``(model, path, was_cached)``."""
-    from ._cycles import reference_cycles
-    from ._markov import DRIVER_MODEL_FORMAT, fit_driver_model, load_driver_model, save_driver_model
+    from .cycles._cycles import reference_cycles
+    from .cycles._markov import DRIVER_MODEL_FORMAT, fit_driver_model, load_driver_model, save_driver_model
 
     cycles = reference_cycles() if cycles is None else cycles
     path = artefact_path("driver-model", DRIVER_MODEL_FORMAT, DRIVER_MODEL_METHOD, cycles_fingerprint(cycles))
@@ -66,9 +76,9 @@ def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool 
     """ECMS's s0 (:func:`hevjax.default_ecms_factor`: the mean PMP-equivalent factor over ``cycles``,
     default the reference cycles), cached, keyed by the vehicle and the cycles.
     Returns ``(s0, path, was_cached)``; with ``lookup_only``, ``None`` instead of solving."""
-    from ._cycles import reference_cycles
-    from ._optimal import pmp_solve
-    from ._sdp import fingerprint
+    from .cycles._cycles import reference_cycles
+    from .strategies._pmp import pmp_solve
+    from .strategies._sdp import fingerprint
 
     cycles = reference_cycles() if cycles is None else cycles
     path = artefact_path("ecms-s0", ECMS_FACTOR_FORMAT, fingerprint(params), cycles_fingerprint(cycles))
@@ -98,8 +108,8 @@ def cached_pmp_solve(params, cycles: list, progress=None, **options):
     same arrays, read back)."""
     import inspect
 
-    from ._optimal import pmp_solve
-    from ._sdp import fingerprint
+    from .strategies._pmp import pmp_solve
+    from .strategies._sdp import fingerprint
 
     defaults = {k: v.default for k, v in inspect.signature(pmp_solve).parameters.items()
                 if v.kind is inspect.Parameter.KEYWORD_ONLY and k not in ("progress", "threads")}

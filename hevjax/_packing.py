@@ -86,7 +86,7 @@ def pack_cycles(cycles: list, *, lane_steps: int | None = None, parts: int = 1,
     shape. Returns ``[(indices into cycles, PackedBatch), ...]`` like
     :func:`hevjax.length_buckets`; a part's summaries hold its cycles first, in the order of its
     indices, then unused padding cycles."""
-    from ._cycles import batch_cycles
+    from .cycles._cycles import batch_cycles
 
     if int(parts) < 1:
         raise ValueError(f"pack_cycles: parts = {parts}; allowed: an integer >= 1")

@@ -1,7 +1,7 @@
 """``hevjax reproduce`` (kept for old imports): the pipeline is :mod:`hevjax.study`."""
 
 from .study import reproduce as reproduce, sweep_panels as sweep_panels  # noqa: F401
-from .study._calibration import (  # noqa: F401
+from .study._calibration import (
     BETAS,
     DWELL_BETAS,
     DWELL_TIMES,

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._cycles import CycleBatch
+from .cycles._cycles import CycleBatch
 
 BATCH_AXIS = "batch"  # the name of the mesh axis the simulators shard over
 

@@ -39,13 +39,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._control import AbstractController, Decision
-from ._cycles import CycleBatch
+from .strategies._control import AbstractController, Decision
+from .cycles._cycles import CycleBatch
 from ._packing import PackedBatch, gather_steps, pack_cycles
-from ._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, pathway_energies
-from ._params import VehicleParams
+from .model._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, pathway_energies
+from .model._params import VehicleParams
 from ._programs import cached_program
-from ._powertrain import Demand, PowertrainState, Status, StepResult, cycle_demand, mean_speed, step
+from .model._powertrain import Demand, PowertrainState, Status, StepResult, cycle_demand, mean_speed, step
 from ._sharding import (
     leading_size,
     pad_cycles,
@@ -499,7 +499,7 @@ def length_buckets(cycles: list, bucket_steps: int = 600) -> list[tuple[np.ndarr
     common batch, at the price of one compilation per bucket length (lengths are
     multiples of ``bucket_steps``, so they recur across cycle sets).
     """
-    from ._cycles import batch_cycles
+    from .cycles._cycles import batch_cycles
 
     if bucket_steps < 1:
         raise ValueError(f"bucket_steps = {bucket_steps}; allowed: >= 1")
@@ -562,7 +562,7 @@ def simulate_cycles(params: VehicleParams, controller: AbstractController, cycle
     part per thread, a few per cent of padding) instead of length buckets of ``bucket_steps``.
     Default (``None``): packed with one JAX device and this module's runners, else buckets. The
     summaries are the same either way (each cycle is computed by the same operations)."""
-    from ._cycles import check_time_step
+    from .cycles._cycles import check_time_step
 
     check_time_step(cycles, params)
     if devices is not None:

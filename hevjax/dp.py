@@ -3,7 +3,7 @@
 See :mod:`hevjax._dp` and docs/dp.md for the methods and their treatment of infeasibility.
 """
 
-from ._dp import (
+from .solvers._dp import (
     AbstractBoundary,
     DPResult,
     DPSolution,

@@ -58,11 +58,11 @@ class _Study:
     """The study's inputs, its worker pool and the SDP maps solved so far (one run of :func:`reproduce`)."""
 
     def __init__(self, progress):
-        from .._config import load_strategy_config
-        from .._cycles import load_random100
-        from .._generate import reference_driver_model
-        from .._params import load_vehicle
-        from .._sdp import sdp_grid
+        from ..model._config import load_strategy_config
+        from ..cycles._cycles import load_random100
+        from ..cycles._generate import reference_driver_model
+        from ..model._params import load_vehicle
+        from ..strategies._sdp import sdp_grid
 
         self.t_start = time.perf_counter()
         self.progress = progress
@@ -105,14 +105,14 @@ class _Study:
         clear_memory()
 
     def sweep(self, controllers, infos, name):
-        from .._study import sweep
+        from ._runs import sweep
 
         return sweep(self.params, self.cycles, controllers, infos, name=name, soc_offsets=SOC_OFFSETS,
                      bucket_steps=BUCKET_STEPS)
 
     def solve(self, pairs, label):
         """SDP maps of ``(alpha, beta)`` pairs, each solved once per study."""
-        from .._sdp import sdp_solve
+        from ..strategies._sdp import sdp_solve
 
         todo = [p for p in pairs if p not in self.maps]
         if todo:
@@ -126,8 +126,8 @@ class _Study:
         return [self.maps[p] for p in pairs]
 
     def sdp_runs(self, pairs, rules=None, label="sdp"):
-        from .._driveability import with_driveability
-        from .._sdp import SDP
+        from ..strategies._driveability import with_driveability
+        from ..strategies._sdp import SDP
 
         ms = self.solve(pairs, label)
         ctrls = [SDP(map=m) if rules is None else with_driveability(SDP(map=m), rules) for m in ms]
@@ -136,8 +136,8 @@ class _Study:
         return self.sweep(ctrls, infos, "sdp")
 
     def ecms_runs(self, s0, kp, psis, rules):
-        from .._driveability import with_driveability
-        from .._optimal import ECMS
+        from ..strategies._driveability import with_driveability
+        from ..strategies._ecms import ECMS
 
         ctrls = [with_driveability(ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(kp), psi=jnp.asarray(q)), rules)
                  for q in psis]
@@ -154,7 +154,7 @@ class _EcmsGrid:
 
 
 def _baselines(st: _Study) -> dict:
-    from .._study import build_strategy, run_strategy
+    from ._runs import build_strategy, run_strategy
 
     st.log("pure thermal and PMP ...")
     out = {}
@@ -167,7 +167,7 @@ def _baselines(st: _Study) -> dict:
 def _ecms_grid(st: _Study) -> _EcmsGrid:
     """ECMS's calibration (3.2.2) as far as it needs nothing from SDP: s0, the k_p x psi grid, k_p."""
     from .._derived import cached_ecms_factor
-    from .._study import calibrate_ecms
+    from ._runs import calibrate_ecms
 
     st.log("ECMS: k_p x psi grid ...")
     params, cycles = st.params, st.cycles
@@ -187,8 +187,8 @@ def _ecms_grid(st: _Study) -> _EcmsGrid:
 
 def _matched_kp(st: _Study, s0) -> list:
     """Fig. 3.14: for each k_p, psi matched per cycle to 2 events per minute."""
-    from .._optimal import ECMS, match_psi
-    from .._study import run_strategy
+    from ..strategies._ecms import ECMS, match_psi
+    from ._runs import run_strategy
 
     rows, n = [], len(st.cycles)
     for k in ECMS_KPS:
@@ -215,8 +215,8 @@ def _sdp_calibration(st: _Study):
 def _ecms_after_sdp(st: _Study, grid: _EcmsGrid, sdp_cal: dict):
     """psi matched to SDP's events per cycle (3.2.2), then the minimum dwell time (4.1.3-4.1.4):
     k_p re-checked against the SOC constraints, and the dwell sweeps."""
-    from .._optimal import ECMS, match_psi
-    from .._study import run_strategy
+    from ..strategies._ecms import ECMS, match_psi
+    from ._runs import run_strategy
 
     s0, kp, cycles = grid.s0, grid.kp, st.cycles
     st.log(f"ECMS: k_p = {kp:g}; psi matched to SDP's events per cycle ...")
@@ -266,13 +266,13 @@ def _rule_jobs(st: _Study, cal: StudyCalibration) -> dict:
 def _trajectory_jobs(st: _Study, cal: StudyCalibration):
     """The figures' simulations: four strategies on the longest cycle (Figs. 3.18, 3.20, 4.15), and
     SDP and ECMS on every cycle under the dwell rule with and without the noise rules (4.17-4.20)."""
-    from .._control import Thermal
-    from .._cycles import batch_cycles
-    from .._driveability import with_driveability
-    from .._optimal import ECMS
-    from .._sdp import SDP
+    from ..strategies._control import Thermal
+    from ..cycles._cycles import batch_cycles
+    from ..strategies._driveability import with_driveability
+    from ..strategies._ecms import ECMS
+    from ..strategies._sdp import SDP
     from .._simulate import simulate, simulate_per_cycle
-    from .._study import build_strategy
+    from ._runs import build_strategy
 
     params, cycles = st.params, st.cycles
     one = [cycles[int(np.argmax([c.duration for c in cycles]))]]

@@ -10,9 +10,9 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from .._generate import KINDS
+from ..cycles._generate import KINDS
 from .._io import write_atomic, write_json
-from .._study import gain_pct
+from ._runs import gain_pct
 
 CORRECTED = "fuel_l_per_100km_corrected"
 CORRECTED_MEAN = "fuel_l_per_100km_corrected_cycle_mean"

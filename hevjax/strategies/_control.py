@@ -37,9 +37,9 @@ import jax.numpy as jnp
 
 from jaxtyping import Array, Float
 
-from ._interp import interp1d
-from ._params import VehicleParams
-from ._powertrain import (
+from ..model._interp import interp1d
+from ..model._params import VehicleParams
+from ..model._powertrain import (
     CandidateTable,
     Control,
     Demand,
@@ -321,7 +321,7 @@ class Heuristic(AbstractController):
     @classmethod
     def from_config(cls, source=None) -> "Heuristic":
         """From the ``heuristic`` section of a strategy config (default: the shipped one)."""
-        from ._config import load_strategy_config
+        from ..model._config import load_strategy_config
 
         h = load_strategy_config(source).heuristic
         return cls(soc_low=_f(h.soc_low), soc_high=_f(h.soc_high), engine_min_power=_f(h.engine_min_power),

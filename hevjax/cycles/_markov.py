@@ -37,7 +37,7 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._artefact import FLOAT, INT, Field, increasing, load_tree, module_skeleton, save_tree, within
+from .._artefact import FLOAT, INT, Field, increasing, load_tree, module_skeleton, save_tree, within
 
 KMH = 1 / 3.6
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._config import warn_implausible
+from ..model._config import warn_implausible
 
 _SPEED_COLUMNS = {"speed_kmh": 3.6, "speed_ms": 1.0}  # divisor to m/s
 _SLOPE_COLUMNS = {"slope_rad": None, "grade_pct": "grade"}

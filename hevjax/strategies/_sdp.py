@@ -43,16 +43,32 @@ import jax.scipy.special as jsp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._cache import cache_dir  # noqa: F401 -- where solved maps are cached (re-exported)
-from ._artefact import (BOOL, FLOAT, INT, ArtefactError, CacheWarning, Field, check_fingerprint, increasing, integer,
-                        is_text, load_tree, module_skeleton, one_of, save_tree, static_fields, warn_invalid_cache,
-                        within)
+from .._cache import cache_dir  # noqa: F401 -- where solved maps are cached (re-exported)
+from .._artefact import (
+    BOOL,
+    FLOAT,
+    INT,
+    ArtefactError,
+    CacheWarning,
+    Field,
+    check_fingerprint,
+    increasing,
+    integer,
+    is_text,
+    load_tree,
+    module_skeleton,
+    one_of,
+    save_tree,
+    static_fields,
+    warn_invalid_cache,
+    within,
+)
 from ._control import AbstractController, admissible, enforce
-from ._limits import check_memory, sdp_memory_bytes
-from ._markov import DriverModel
-from ._optimal import _UNMET
-from ._policy_iteration import AbstractMDP, PIResult, PISolution, policy_iteration
-from ._powertrain import (
+from .._limits import check_memory, sdp_memory_bytes
+from ..cycles._markov import DriverModel
+from ._pmp import _UNMET
+from ..solvers._policy_iteration import AbstractMDP, PIResult, PISolution, policy_iteration
+from ..model._powertrain import (
     Control,
     PowertrainState,
     candidate_count,
@@ -60,7 +76,7 @@ from ._powertrain import (
     evaluate_candidates,
     full_torque_candidates,
     grid_demand,
-    model_gear as model_gear,  # re-exported: it was defined here
+    model_gear as model_gear,
     step,
 )
 
@@ -99,7 +115,7 @@ def sdp_grid(params, *, n_soc: int = 41, top_speed: float | None = None, speed_s
         if not (np.isfinite(value) and value > 0):
             raise ValueError(f"{name} {value!r}; allowed: a positive number")
     if top_speed is None:
-        from ._cycles import reference_cycles
+        from ..cycles._cycles import reference_cycles
 
         top_speed = max(float(np.max(c.speed)) for c in reference_cycles())
     if not (np.isfinite(top_speed) and top_speed > speed_step):
@@ -448,7 +464,7 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
         raise ValueError(f"evaluation {evaluation!r}; allowed: 'krylov', 'jax-gmres'")
 
     if model is None:
-        from ._generate import reference_driver_model
+        from ..cycles._generate import reference_driver_model
 
         model = reference_driver_model()
     grid = sdp_grid(params) if grid is None else grid
@@ -565,11 +581,11 @@ def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress
     with a :class:`~hevjax._artefact.CacheWarning`; one solved for other fingerprints is a
     quiet miss. Either way the map is solved again and the entry replaced atomically."""
     if spec is None:
-        from ._config import load_strategy_config
+        from ..model._config import load_strategy_config
 
         spec = load_strategy_config().sdp
     if model is None:
-        from ._generate import reference_driver_model
+        from ..cycles._generate import reference_driver_model
 
         model = reference_driver_model()
     path = os.path.join(cache_dir(), f"sdp-{_map_cache_key(params, spec, model)}.eqx")

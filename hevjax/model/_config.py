@@ -72,7 +72,7 @@ def plausibility_errors(enabled: bool = True):
         yield
 
 
-_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__)) + os.sep
+_PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep  # hevjax/
 
 
 def warn_implausible(message: str) -> None:

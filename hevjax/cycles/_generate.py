@@ -45,7 +45,7 @@ import numpy as np
 import os
 
 from ._cycles import Cycle, cycle_csv_text, cycle_statistics, reference_cycles
-from ._io import write_atomic
+from .._io import write_atomic
 from ._markov import DriverModel, fit_driver_model
 
 KINDS = ("urban", "suburban", "mixed")
@@ -224,7 +224,7 @@ def _split_mix(n):
 def reference_driver_model() -> DriverModel:
     """The driver model fitted on the reference database with the default grids (fitted once and
     cached: :func:`hevjax._derived.cached_driver_model`)."""
-    from ._derived import cached_driver_model
+    from .._derived import cached_driver_model
 
     return cached_driver_model(reference_cycles())[0]
 

@@ -40,7 +40,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._control import FREE, OFF, ON, AbstractController, EngineConstraint
-from ._powertrain import CandidateTable, Control, Demand, engine_torque_for_demand, model_gear, step, wheel_demand
+from ..model._powertrain import (
+    CandidateTable,
+    Control,
+    Demand,
+    engine_torque_for_demand,
+    model_gear,
+    step,
+    wheel_demand,
+)
 
 KMH = 1 / 3.6
 
@@ -220,7 +228,7 @@ def with_driveability(controller: AbstractController, spec=None) -> AbstractCont
     :class:`~hevjax._config.DriveabilitySpec`; default: the shipped strategy config), in the
     thesis's order: dwell time, noise, high speed, deceleration."""
     if spec is None:
-        from ._config import load_strategy_config
+        from ..model._config import load_strategy_config
 
         spec = load_strategy_config().driveability
     f = lambda x: jnp.asarray(x, float)  # noqa: E731

@@ -15,15 +15,17 @@ import numpy as np
 
 import jax.numpy as jnp
 
-from ._control import AbstractController, Heuristic, Thermal
-from ._generate import KINDS, classify
-from ._derived import cached_ecms_factor, cached_pmp_solve
-from ._optimal import ECMS, PMP, Replay, dp_solve_cycles
-from ._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
-from ._powertrain import Status
-from ._results import GAIN_KEYS, StrategySummary
-from ._sharding import leading_size
-from ._simulate import (
+from ..strategies._control import AbstractController, Heuristic, Thermal
+from ..cycles._generate import KINDS, classify
+from .._derived import cached_ecms_factor, cached_pmp_solve
+from ..strategies._ecms import ECMS
+from ..strategies._pmp import PMP
+from ..strategies._vehicle_dp import Replay, dp_solve_cycles
+from ..model._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
+from ..model._powertrain import Status
+from .._results import GAIN_KEYS, StrategySummary
+from .._sharding import leading_size
+from .._simulate import (
     fuel_l_per_100km,
     simulate_cycles,
     simulate_initial_soc,
@@ -69,7 +71,7 @@ def _dp(params, cycles, strategy_config, progress):
 
 
 def _ecms(params, cycles, strategy_config, progress):
-    from ._config import load_strategy_config
+    from ..model._config import load_strategy_config
 
     e = load_strategy_config(strategy_config).ecms
     s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params)[0]
@@ -79,8 +81,8 @@ def _ecms(params, cycles, strategy_config, progress):
 
 
 def _sdp(params, cycles, strategy_config, progress, sdp_map=None):
-    from ._config import load_strategy_config
-    from ._sdp import SDP, cached_sdp_map, load_sdp_map
+    from ..model._config import load_strategy_config
+    from ..strategies._sdp import SDP, cached_sdp_map, load_sdp_map
 
     spec = load_strategy_config(strategy_config).sdp
     if sdp_map is not None:  # a map file given by the user: verified, never re-solved
@@ -95,8 +97,8 @@ def _sdp(params, cycles, strategy_config, progress, sdp_map=None):
 
 
 def _sdp_mlp(params, cycles, strategy_config, progress):
-    from ._config import load_strategy_config
-    from ._sdp_mlp import SDPMLP, cached_sdp_policy, read_policy_info
+    from ..model._config import load_strategy_config
+    from ..strategies._sdp_mlp import SDPMLP, cached_sdp_policy, read_policy_info
 
     spec = load_strategy_config(strategy_config).sdp
     policy, path, was_cached = cached_sdp_policy(params, spec, progress=progress)
@@ -134,8 +136,8 @@ def build_strategy(name: str, params, cycles, strategy_config=None, progress=Non
     else:
         ctrl, per_cycle, info = _BUILDERS[name](params, cycles, strategy_config, progress)
     if name in ONLINE:
-        from ._config import load_strategy_config
-        from ._driveability import with_driveability
+        from ..model._config import load_strategy_config
+        from ..strategies._driveability import with_driveability
 
         rules = load_strategy_config(strategy_config).driveability
         ctrl = with_driveability(ctrl, rules)
@@ -426,8 +428,8 @@ def calibrate_sdp(params, cycles: list, alphas, betas, *, spec=None, model=None,
     Returns one summary per setting, as :func:`calibrate_ecms`, with ``alpha``, ``beta``
     and the map's ``map_iterations`` and ``map_result``. ``devices``: as :func:`calibrate_ecms`
     (the simulations only; the maps are solved as without it)."""
-    from ._config import load_strategy_config
-    from ._sdp import SDP, sdp_grid, sdp_solve
+    from ..model._config import load_strategy_config
+    from ..strategies._sdp import SDP, sdp_grid, sdp_solve
 
     spec = load_strategy_config().sdp if spec is None else spec
     grid = [(float(a), float(b)) for a in alphas for b in betas]

@@ -47,12 +47,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._control import admissible, demand_impossible, least_unmet
-from ._derived import cached_ecms_factor
-from ._optimal import ECMS
-from ._powertrain import (PowertrainState, candidate_count, cycle_demand, engine_candidates, evaluate_candidates,
-                          full_torque_candidates, mean_speed)
-from ._sharding import sharding_mesh
-from ._simulate import length_buckets
+from .._derived import cached_ecms_factor
+from ._ecms import ECMS
+from ..model._powertrain import (
+    PowertrainState,
+    candidate_count,
+    cycle_demand,
+    engine_candidates,
+    evaluate_candidates,
+    full_torque_candidates,
+    mean_speed,
+)
+from .._sharding import sharding_mesh
+from .._simulate import length_buckets
 
 PSI_SCALE = 1e-4  # kg per event: psi = PSI_SCALE * z[2]
 TIE_BREAK = 1e-12  # kg per candidate index: far below any temperature in use, far above rounding
@@ -192,7 +199,7 @@ def relaxed_heuristic_step(params, h, soc, charging, p_on, optimal_line, demand,
 
     Returns ``(fuel kg, next SOC, next charge-mode probability, next engine-on probability,
     expected event)``; as ``tau -> 0`` the exact strategy's step."""
-    from ._powertrain import Control
+    from ..model._powertrain import Control
 
     w_soc, w_power, w_acc, w_torque = (tau * w for w in HEURISTIC_WIDTHS)
     power, engaged, t_max, t_opt, t_dem = h.rule_inputs(params, demand, optimal_line)
@@ -319,7 +326,7 @@ def _check_schedule(outer_iterations, inner_steps, temperature):
 
 def _charge_value(params, s0_reference):
     """kg of fuel per unit SOC stored, at the PMP-equivalent factor ``s0_reference``."""
-    from ._powertrain import open_circuit_voltage
+    from ..model._powertrain import open_circuit_voltage
 
     voc = float(open_circuit_voltage(params.battery, params.soc_target))
     return s0_reference * float(params.battery.capacity) * voc / float(params.fuel_lhv)
@@ -334,13 +341,13 @@ def _descend(params, cycles, relaxation, z, *, describe, project, judge, mask=No
     ``judge(z) -> exact summary`` (three exact runs); ``soc_offsets``: see :func:`_bucket_lagrangian`
     (each value-and-gradient then costs ``1 + len(soc_offsets)`` strategy evaluations)."""
     import optax  # imported here: its import takes 0.1 s, and few commands need it
-    from ._simulate import fuel_l_per_100km
+    from .._simulate import fuel_l_per_100km
 
     t_start = time.perf_counter()
     buckets = length_buckets(cycles, bucket_steps)
     mesh = sharding_mesh(devices, params)
     if mesh is not None:  # the cycle axis over the devices; dummy cycles (no steps) cost and violate nothing
-        from ._sharding import pad_cycles, padded_size, replicate, shard_leading
+        from .._sharding import pad_cycles, padded_size, replicate, shard_leading
 
         params = replicate(params, mesh)
         buckets = [(np.pad(idx, (0, padded_size(len(idx), mesh.size) - len(idx)), mode="edge"),
@@ -425,7 +432,7 @@ def calibrate_ecms_gradient(params, cycles: list, *, s0=None, kp: float = 1.0, p
     ``devices``: shard the cycle axis over JAX devices (as :func:`hevjax.simulate`; ``None``: all).
     ``progress(message)`` gets a line per gradient step. Parameters of the result: ``s0``, ``kp``, ``psi``.
     """
-    from ._study import calibrate_ecms
+    from ..study._runs import calibrate_ecms
 
     _check_schedule(outer_iterations, inner_steps, temperature)
     if kp < 0 or psi < 0:
@@ -470,7 +477,7 @@ def calibrate_heuristic_gradient(params, cycles: list, *, start=None, outer_iter
     rule-based strategy's marginal cost of charge is not PMP's, so the one-run first-order
     correction of ECMS would misprice its final SOC. Other arguments as :func:`calibrate_ecms_gradient`."""
     from ._control import Heuristic
-    from ._study import SOC_CORRECTION_OFFSETS, sweep
+    from ..study._runs import SOC_CORRECTION_OFFSETS, sweep
 
     _check_schedule(outer_iterations, inner_steps, temperature)
     base = Heuristic.from_config() if start is None else start
