@@ -72,6 +72,34 @@ def warn_invalid_cache(err: ArtefactError, action: str, stacklevel: int = 3) -> 
                   stacklevel=stacklevel)
 
 
+def read_cached(path: str, load: Callable, action: str, check: Callable | None = None):
+    """A cache entry: ``load(path)``, then ``check(entry)`` (default: the entry); ``None`` when
+    there is none. A missing file, or one ``check`` refuses with a ``ValueError`` (made for other
+    inputs), is a quiet miss; one that cannot be read or fails its checks (:class:`ArtefactError`)
+    a miss with a :class:`CacheWarning` saying what happens now (``action``)."""
+    if not os.path.exists(path):
+        return None
+    try:
+        entry = load(path)
+    except ArtefactError as err:  # unreadable or invalid: warn, rebuild, replace it
+        warn_invalid_cache(err, action, stacklevel=4)
+        return None
+    try:
+        return entry if check is None else check(entry)
+    except ValueError:
+        return None  # valid but stale (other fingerprints): rebuild
+
+
+def write_cached(path: str, what: str, save: Callable) -> None:
+    """``save(path)``; an unwritable cache costs the next run the work, never this run's result: a
+    :class:`CacheWarning` instead of an ``OSError``."""
+    try:
+        save(path)  # atomic: a unique temporary file, then a rename
+    except OSError as err:
+        warnings.warn(f"{what} cache entry {path!r} cannot be written ({err.strerror or err}); the result is used "
+                      "but not cached", CacheWarning, stacklevel=3)
+
+
 # ---------------------------------------------------------------------------------------------
 # writing
 

@@ -12,21 +12,18 @@ run's result.
 from __future__ import annotations
 
 import dataclasses
-import os
-import warnings
 
 import numpy as np
 
 from ._artefact import (
     BOOL,
     FLOAT,
-    ArtefactError,
-    CacheWarning,
     Field,
     dict_skeleton,
     load_tree,
+    read_cached,
     save_tree,
-    warn_invalid_cache,
+    write_cached,
 )
 from ._cache import artefact_path
 from ._results import PMPSolution
@@ -46,14 +43,6 @@ def cycles_fingerprint(cycles) -> str:
     return fingerprint([(np.asarray(c.speed), np.asarray(c.slope)) for c in cycles]) + str(len(cycles))
 
 
-def _store(path: str, what: str, save) -> None:
-    try:
-        save(path)
-    except OSError as err:
-        warnings.warn(f"{what} cache entry {path!r} cannot be written ({err.strerror or err}); the result is used "
-                      "but not cached", CacheWarning, stacklevel=3)
-
-
 def cached_driver_model(cycles=None):
     """:func:`hevjax.fit_driver_model` on ``cycles`` (default: the reference cycles) with the
     default grids, cached. Returns ``(model, path, was_cached)``."""
@@ -62,13 +51,11 @@ def cached_driver_model(cycles=None):
 
     cycles = reference_cycles() if cycles is None else cycles
     path = artefact_path("driver-model", DRIVER_MODEL_FORMAT, DRIVER_MODEL_METHOD, cycles_fingerprint(cycles))
-    if os.path.exists(path):
-        try:
-            return load_driver_model(path), path, True
-        except ArtefactError as err:
-            warn_invalid_cache(err, "fitting again")
+    model = read_cached(path, load_driver_model, "fitting again")
+    if model is not None:
+        return model, path, True
     model = fit_driver_model(cycles)
-    _store(path, "driver model", lambda p: save_driver_model(model, p))
+    write_cached(path, "driver model", lambda p: save_driver_model(model, p))
     return model, path, False
 
 
@@ -82,12 +69,10 @@ def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool 
 
     cycles = reference_cycles() if cycles is None else cycles
     path = artefact_path("ecms-s0", ECMS_FACTOR_FORMAT, fingerprint(params), cycles_fingerprint(cycles))
-    if os.path.exists(path):
-        try:
-            a, _, _ = load_tree(path, "ECMS factor", ECMS_FACTOR_FORMAT, _ECMS_FACTOR_SCHEMA, dict_skeleton)
-            return float(a["s0"]), path, True
-        except ArtefactError as err:
-            warn_invalid_cache(err, "solving PMP again")
+    a = read_cached(path, lambda p: load_tree(p, "ECMS factor", ECMS_FACTOR_FORMAT, _ECMS_FACTOR_SCHEMA,
+                                              dict_skeleton)[0], "solving PMP again")
+    if a is not None:
+        return float(a["s0"]), path, True
     if lookup_only:
         return None
     r = pmp_solve(params, cycles, progress=progress)
@@ -96,7 +81,7 @@ def cached_ecms_factor(params, cycles=None, progress=None, *, lookup_only: bool 
         raise ValueError(f"ECMS factor: the target SOC is reachable by PMP on none of the {len(cycles)} reference "
                          "cycles; allowed: cycles on which PMP reaches the target (or give s0 in the strategy config)")
     s0 = float(np.mean(r.equivalence_factor[ok]))
-    _store(path, "ECMS factor", lambda p: save_tree(p, ECMS_FACTOR_FORMAT, {"s0": np.float64(s0),
+    write_cached(path, "ECMS factor", lambda p: save_tree(p, ECMS_FACTOR_FORMAT, {"s0": np.float64(s0),
                                                                            "reachable_cycles": np.float64(ok.sum())}))
     return s0, path, False
 
@@ -122,13 +107,11 @@ def cached_pmp_solve(params, cycles: list, progress=None, **options):
     path = artefact_path("pmp-costates", PMP_COSTATE_FORMAT, fingerprint(params), cycles_fingerprint(cycles),
                          repr(settings))
     schema = {k: Field(BOOL if k in _PMP_FLAGS else FLOAT, (n,), finite=k not in _PMP_FLAGS) for k in _PMP_FIELDS}
-    if os.path.exists(path):
-        try:
-            a, _, _ = load_tree(path, "PMP co-states", PMP_COSTATE_FORMAT, schema, dict_skeleton)
-            return PMPSolution(**{k: np.asarray(a[k]) for k in _PMP_FIELDS}), path, True
-        except ArtefactError as err:
-            warn_invalid_cache(err, "solving PMP again")
+    a = read_cached(path, lambda p: load_tree(p, "PMP co-states", PMP_COSTATE_FORMAT, schema, dict_skeleton)[0],
+                    "solving PMP again")
+    if a is not None:
+        return PMPSolution(**{k: np.asarray(a[k]) for k in _PMP_FIELDS}), path, True
     r = pmp_solve(params, cycles, progress=progress, threads=threads, **options)
-    _store(path, "PMP co-states", lambda p: save_tree(p, PMP_COSTATE_FORMAT, {
+    write_cached(path, "PMP co-states", lambda p: save_tree(p, PMP_COSTATE_FORMAT, {
         k: np.asarray(getattr(r, k), bool if k in _PMP_FLAGS else np.float64) for k in _PMP_FIELDS}))
     return r, path, False

@@ -34,6 +34,9 @@ MOVED = {  # old name under hevjax -> where it lives now
 }
 
 
+_OWN_SPECS: dict = {}  # old name -> the module's own spec, between create_module and exec_module
+
+
 class _OldPath(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def find_spec(self, fullname, path=None, target=None):
         if fullname.startswith("hevjax.") and fullname[len("hevjax."):] in MOVED:
@@ -41,10 +44,13 @@ class _OldPath(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         return None
 
     def create_module(self, spec):
-        return importlib.import_module("hevjax." + MOVED[spec.name[len("hevjax."):]])
+        module = importlib.import_module("hevjax." + MOVED[spec.name[len("hevjax."):]])
+        _OWN_SPECS[spec.name] = module.__spec__  # the import system replaces it with the old name's next
+        return module
 
     def exec_module(self, module):
-        pass  # the module is already imported under its own name
+        # already imported under its own name: give it back its own __spec__ (relative imports read it)
+        module.__spec__ = _OWN_SPECS.pop(module.__spec__.name)
 
 
 def install() -> None:

@@ -115,3 +115,19 @@ def test_the_commands_write_results_through_one_emitter():
     stdout = [n.lineno for n in calls if n.func.id == "print" and id(n) not in inside
               and not any(k.arg == "file" for k in n.keywords)]
     assert not stdout, f"print to standard output outside _emit at lines {stdout}"
+
+
+def test_the_old_flat_module_paths_still_import():
+    code = ("import importlib, warnings; warnings.simplefilter('error')\n"
+            "import hevjax\n"
+            "from hevjax._moved import MOVED\n"
+            "for old, new in MOVED.items():\n"
+            "    a, b = importlib.import_module('hevjax.' + old), importlib.import_module('hevjax.' + new)\n"
+            "    assert a is b and getattr(hevjax, old) is b and b.__spec__.name == 'hevjax.' + new, old\n"
+            "from hevjax._sdp import model_gear, sdp_grid\n"
+            "from hevjax._optimal import ECMS, PMP, Replay, dp_solve_cycles, match_psi\n"
+            "assert ECMS is hevjax.ECMS and dp_solve_cycles is hevjax.dp_solve_cycles\n"
+            "sdp_grid(hevjax.load_vehicle())  # relative imports inside a module imported by its old name\n"
+            "print('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

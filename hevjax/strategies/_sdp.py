@@ -34,7 +34,6 @@ import dataclasses
 import hashlib
 import math
 import os
-import warnings
 
 import equinox as eqx
 import jax
@@ -49,7 +48,6 @@ from .._artefact import (
     FLOAT,
     INT,
     ArtefactError,
-    CacheWarning,
     Field,
     check_fingerprint,
     increasing,
@@ -58,10 +56,11 @@ from .._artefact import (
     load_tree,
     module_skeleton,
     one_of,
+    read_cached,
     save_tree,
     static_fields,
-    warn_invalid_cache,
     within,
+    write_cached,
 )
 from ._control import AbstractController, admissible, enforce
 from .._limits import check_memory, sdp_memory_bytes
@@ -589,24 +588,13 @@ def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress
 
         model = reference_driver_model()
     path = os.path.join(cache_dir(), f"sdp-{_map_cache_key(params, spec, model)}.eqx")
-    if os.path.exists(path):
-        try:
-            m = load_sdp_map(path)
-        except ArtefactError as err:  # unreadable or invalid: warn, solve again, replace it
-            warn_invalid_cache(err, "solving again")
-        else:
-            try:
-                return m.check(params, model), path, True
-            except ValueError:
-                pass  # valid but stale (other fingerprints): solve again
+    m = read_cached(path, load_sdp_map, "solving again", lambda m: m.check(params, model))
+    if m is not None:
+        return m, path, True
     grid = sdp_grid(params, n_soc=spec.soc_points, speed_step=spec.speed_step,
                     acceleration_step=spec.acceleration_step, acceleration_limit=spec.acceleration_limit)
     m, _ = sdp_solve(params, model, grid, alpha=spec.alpha, beta=spec.beta, n_torques=spec.torques, progress=progress)
-    try:
-        save_sdp_map(m, path)  # atomic: a unique temporary file, then a rename
-    except OSError as err:  # an unwritable cache costs the next run a solve, never this run's result
-        warnings.warn(f"SDP map cache entry {path!r} cannot be written ({err.strerror or err}); the map is used "
-                      "but not cached", CacheWarning, stacklevel=2)
+    write_cached(path, "SDP map", lambda p: save_sdp_map(m, p))
     return m, path, False
 
 

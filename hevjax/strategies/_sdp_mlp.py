@@ -33,7 +33,6 @@ import hashlib
 import json
 import os
 import time
-import warnings
 
 import equinox as eqx
 import jax
@@ -44,7 +43,6 @@ from jaxtyping import Array, Float
 from .._artefact import (
     FLOAT,
     ArtefactError,
-    CacheWarning,
     Field,
     check_fingerprint,
     check_metadata,
@@ -52,12 +50,13 @@ from .._artefact import (
     is_text,
     load_tree,
     one_of,
+    read_cached,
     read_leaves,
     save_tree,
     static_fields,
     tree_skeleton,
-    warn_invalid_cache,
     within,
+    write_cached,
 )
 from ._control import AbstractController, enforce
 from ..model._powertrain import Control, engine_max_torque, engine_speed, grid_demand, wheel_demand
@@ -590,16 +589,9 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
     key = hashlib.sha256(repr((POLICY_FORMAT, m.vehicle_fingerprint, m.model_fingerprint, map_fingerprint(m),
                                dataclasses.astuple(training))).encode()).hexdigest()[:16]
     path = os.path.join(cache_dir(), f"sdp-mlp-{key}.eqx")
-    if os.path.exists(path):
-        try:
-            policy = load_sdp_policy(path)
-        except ArtefactError as err:  # unreadable or invalid: warn, fit again, replace it
-            warn_invalid_cache(err, "fitting again")
-        else:
-            try:
-                return policy.check(params, model, m), path, True
-            except ValueError:
-                pass  # valid but stale (other fingerprints): fit again
+    policy = read_cached(path, load_sdp_policy, "fitting again", lambda p: p.check(params, model, m))
+    if policy is not None:
+        return policy, path, True
     weights = None
     if training.visit_cycles > 0:
         say(f"visited states: {training.visit_cycles} generated cycles, seed {training.visit_seed}")
@@ -609,9 +601,5 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
     policy, info = fit_sdp_policy(m, params, weights=weights, progress=lambda s, loss: say(
         f"  step {s}: loss {loss:.4f}"), **fields)
     info = dict(info, training=dataclasses.asdict(training), sizes=size_report(policy, m))
-    try:
-        save_sdp_policy(policy, path, info)  # atomic: a unique temporary file, then a rename
-    except OSError as err:  # an unwritable cache costs the next run a fit, never this run's result
-        warnings.warn(f"SDP policy cache entry {path!r} cannot be written ({err.strerror or err}); the policy is "
-                      "used but not cached", CacheWarning, stacklevel=2)
+    write_cached(path, "SDP policy", lambda p: save_sdp_policy(policy, p, info))
     return policy, path, False
