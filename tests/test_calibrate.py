@@ -161,6 +161,7 @@ def test_heuristic_gradient_calibration_is_judged_by_the_exact_strategy(params, 
     assert exact["fuel_l_per_100km_corrected"] == pytest.approx(r.exact["fuel_l_per_100km_corrected"], rel=1e-9)
 
 
+@pytest.mark.slow
 def test_cli_calibrate_heuristic(tmp_path, capsys):
     out = tmp_path / "h.json"
     rc = main(["calibrate", "heuristic", "--cycles", "nedc", "--s0", "2.9731", "--outer-iterations", "1",

@@ -73,6 +73,7 @@ def test_dwell_does_not_fire_on_long_dwells(params):
     np.testing.assert_array_equal(torque, free_t)
 
 
+@pytest.mark.slow
 def test_dwell_gives_way_at_standstill(params):
     speed = [0.0] * 30 + [20.0] * 10 + [0.0] * 30
     wants = np.zeros(70, bool)
@@ -103,6 +104,7 @@ def test_dwell_gives_way_when_the_motor_alone_cannot_meet_the_demand(params):
     assert rules["short_by_motor_alone"] >= 1
 
 
+@pytest.mark.slow
 def test_steep_deceleration_forces_the_engine_off(params):
     speed = np.concatenate([[0.0], np.full(40, 60.0), 60 - 3.6 * 2.0 * np.arange(1, 6), np.full(10, 24.0)])
     wants = np.ones(speed.size, bool)
@@ -118,6 +120,7 @@ def _noise(inner, margin=0.02):
                              reference_acceleration=jnp.asarray(1.0), soc_margin=jnp.asarray(margin))
 
 
+@pytest.mark.slow
 def test_noise_rule_1_engine_off_below_20_kmh(params):
     speed = [0.0] + [15.0] * 30 + [60.0] * 30
     on, _, rules, _ = _run(params, _noise(_script(np.ones(61, bool))), speed)

@@ -66,7 +66,7 @@ def _between_grid_torques(params, n):
     raise AssertionError("no such step")
 
 
-@pytest.mark.parametrize("strategy", ["pmp", "ecms"])
+@pytest.mark.parametrize("strategy", [pytest.param("pmp", marks=pytest.mark.slow), "ecms"])
 def test_exact_demand_torque_picked_when_cheapest(params, strategy):
     # at the lower SOC bound nothing may discharge, and with a zero price on battery energy
     # charging buys nothing: the engine alone meeting the demand is the cheapest admissible control
@@ -106,6 +106,7 @@ def test_pmp_candidate_sets_are_checked():
         hevjax.PMP(costate=jnp.asarray(0.0), candidates="bogus")
 
 
+@pytest.mark.slow
 def test_pinned_pmp_never_shifts_the_load(params):
     cycles = hevjax.load_cycles("nycc")
     r = hevjax.pmp_solve(params, cycles, candidates="pinned")
@@ -118,6 +119,7 @@ def test_pinned_pmp_never_shifts_the_load(params):
     assert np.all(np.abs(np.asarray(t.motor_torque[0])[drive]) < 1e-9)
 
 
+@pytest.mark.slow
 def test_load_point_shifting_is_measurable_on_wltc(params):
     """Free PMP against PMP with the engine pinned to the demand, each with its own co-state.
     Issue 14 asks for >= 1 % of the thermal fuel; the sourced vehicle gives 0.20 % (docs/validation.md),

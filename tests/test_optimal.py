@@ -89,6 +89,7 @@ def test_dp_with_event_cost_has_fewer_events(params):
     assert costly["feasible"][0] and events(costly) < events(plain)
 
 
+@pytest.mark.slow
 def test_cli_compare_optimal(tmp_path):
     out = tmp_path / "o.json"
     assert main(["compare", "--strategies", "pmp,dp", "--cycles", "wltc_class3b", "--json", str(out), "--quiet"]) == 0

@@ -61,6 +61,7 @@ def test_kept_program_equals_the_plain_one_and_is_read_back(params, short_batch,
     _same(plain, program(params, heuristic, short_batch, socs))
 
 
+@pytest.mark.slow
 def test_keys_follow_shapes_static_values_and_classes(params, short_batch, folder):
     program = _programs.cached_program(_simulate_initial_soc.__wrapped__)
     ecms = hevjax.ECMS(s0=jnp.asarray(2.9), kp=jnp.asarray(1.0), psi=jnp.asarray(5e-4), n_torques=5)

@@ -83,6 +83,7 @@ def test_vmap_over_problems_equals_a_loop():
         np.testing.assert_allclose(np.asarray(batched.cost_to_go[i]), np.asarray(one.cost_to_go), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_both_evaluations_find_the_same_optimum_on_random_mdps():
     """The default evaluation ("krylov") and the one before issue 17 ("jax-gmres") converge to
     the same policy and cost-to-go; only "krylov" counts its products."""
@@ -281,6 +282,7 @@ def test_sdp_solve_rejects_bad_weights(params, small):
         hevjax.sdp_grid(params, n_soc=2)
 
 
+@pytest.mark.slow
 def test_controller_interpolation_never_mixes_an_off_torque(params, small_maps):
     """Between an engine-on and an engine-off neighbour the torque is the on-neighbours' mean."""
     m = small_maps[0][1]

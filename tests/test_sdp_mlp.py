@@ -143,6 +143,7 @@ def test_size_report_is_consistent(small_map, fitted):
     assert mlp.policy_nbytes(half) == r["policy_parameters"] * 2
 
 
+@pytest.mark.slow
 def test_visit_weights_count_the_steps_and_the_test_seed_is_refused(params, small_map):
     cycles = hevjax.load_cycles("nedc")
     w = mlp.visit_weights(params, small_map, cycles)

@@ -81,6 +81,8 @@ SCRIPT = textwrap.dedent(r"""
                 for c in hevjax.load_cycles(names)]
 
     def maxdiff(a, b):  # largest relative difference over two JSON-like trees (numbers; others equal)
+        if isinstance(a, hevjax.Result):
+            a, b = a.to_json(), b.to_json()
         if isinstance(a, dict):
             assert a.keys() == b.keys(), (a.keys(), b.keys())
             return max([maxdiff(a[k], b[k]) for k in a if k != "wall_s"], default=0.0)
