@@ -22,25 +22,31 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--json", default=None)
+    parser.add_argument("--smoke", action="store_true", help="the cheapest path: 4 cycles, 8 traces (tests)")
     args = parser.parse_args()
     model = hevjax.reference_driver_model()
+    generate = (lambda: hevjax.generate_cycles(model, 4, seed=0, batch=32)) if args.smoke else (
+        lambda: hevjax.generate_random100(model))
+    traces = 8 if args.smoke else 256
+    repeat = 1 if args.smoke else args.repeat
 
     t0 = time.perf_counter()
-    hevjax.generate_random100(model)
+    generate()
     first = time.perf_counter() - t0
     runs = []
-    for _ in range(args.repeat):
+    for _ in range(repeat):
         t0 = time.perf_counter()
-        cycles, _ = hevjax.generate_random100(model)
+        cycles, _ = generate()
         runs.append(time.perf_counter() - t0)
     key = jax.random.PRNGKey(0)
-    jax.block_until_ready(hevjax.sample_traces(model, key, 256))
+    jax.block_until_ready(hevjax.sample_traces(model, key, traces))
     t0 = time.perf_counter()
-    jax.block_until_ready(hevjax.sample_traces(model, key, 256))
+    jax.block_until_ready(hevjax.sample_traces(model, key, traces))
     raw = time.perf_counter() - t0
     result = dict(benchmark="generate random100", first_call_s=first, after_compilation_s=min(runs),
                   cycles=len(cycles), cycle_steps=sum(c.n_steps for c in cycles),
-                  chain_traces=256, chain_steps=256 * 3599, chain_run_s=raw, chain_steps_per_s=256 * 3599 / raw,
+                  chain_traces=traces, chain_steps=traces * 3599, chain_run_s=raw,
+                  chain_steps_per_s=traces * 3599 / raw,
                   machine=f"{platform.machine()} {os.cpu_count()} cores", backend=jax.default_backend(),
                   jax=jax.__version__)
     for k, v in result.items():

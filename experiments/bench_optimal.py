@@ -85,10 +85,16 @@ def main():
     parser.add_argument("--skip-pmp", action="store_true")
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--smoke", action="store_true", help="the cheapest path: 120 s of WLTC, NEDC for random100, "
+                                                              "one repeat (tests)")
     args = parser.parse_args()
     params = hevjax.load_vehicle()
     wltc = [hevjax.load_cycle("wltc_class3b")]
-    r100 = hevjax.load_random100()
+    r100 = hevjax.load_cycles("nedc") if args.smoke else hevjax.load_random100()
+    if args.smoke:
+        c = wltc[0]
+        wltc = [hevjax.Cycle(name=c.name, speed=c.speed[:121], slope=c.slope[:121])]
+    repeats = 1 if args.smoke else 3
     out = dict(machine=f"{platform.machine()} {os.cpu_count()} cores", backend=jax.default_backend(),
                jax=jax.__version__, dtype="float64", n_torques=41, n_soc=401)
 
@@ -113,7 +119,7 @@ def main():
     pairs = 1800 * 401 * hevjax.candidate_count(41)
     for method in ("level_set", "strict", "penalty"):
         _, first = _timed(lambda: hevjax.dp_solve_cycles(params, wltc, boundary=method))
-        runs = [_timed(lambda: hevjax.dp_solve_cycles(params, wltc, boundary=method)) for _ in range(3)]
+        runs = [_timed(lambda: hevjax.dp_solve_cycles(params, wltc, boundary=method)) for _ in range(repeats)]
         dpw, run = runs[0][0], min(r[1] for r in runs)
         key = f"dp_wltc_{method}"
         out.update({f"{key}_first_s": first, f"{key}_s": run, f"{key}_fuel_kg": float(dpw["fuel"][0]),

@@ -50,7 +50,12 @@ def main():
     parser.add_argument("--revision", default="b26feb5", help="git revision to compare with (default: before issue 17)")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--strategies", default="ecms,heuristic")
+    parser.add_argument("--smoke", action="store_true", help="the cheapest path: the heuristic on NEDC, one repeat "
+                                                             "(tests)")
     args = parser.parse_args()
+    if args.smoke:
+        args.repeat, args.strategies = 1, "heuristic"
+    load = (lambda pkg: pkg.load_cycles("nedc")) if args.smoke else (lambda pkg: pkg.load_random100())
     hevjax.default_compilation_cache()
     with tempfile.TemporaryDirectory() as folder:
         try:
@@ -58,7 +63,7 @@ def main():
         except (OSError, subprocess.CalledProcessError) as err:
             print(f"bench_previous: cannot copy revision {args.revision!r} ({err}); skipped")
             return
-        cycles = hevjax.load_random100()
+        cycles = load(hevjax)
         steps = sum(c.n_steps for c in cycles)
         print(f"machine {platform.machine()} {os.cpu_count()} cores, jax {jax.__version__} {jax.default_backend()}, "
               f"float64; random100, {steps} cycle-steps; previous = {args.revision}")
@@ -67,7 +72,7 @@ def main():
             runs = {}
             for label, pkg in (("new", hevjax), ("previous", prev)):
                 params = pkg.load_vehicle()
-                pcycles = pkg.load_random100()
+                pcycles = load(pkg)
                 if name == "ecms":
                     e = pkg.load_strategy_config().ecms
                     ctrl = pkg.ECMS(s0=jnp.asarray(2.6), kp=jnp.asarray(e.kp), psi=jnp.asarray(e.psi),

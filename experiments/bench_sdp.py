@@ -89,12 +89,17 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=2, help="solves per method after compilation (interleaved)")
     ap.add_argument("--no-random100", action="store_true", help="skip the comparison on random100")
     ap.add_argument("--json", help="write the figures to this file")
+    ap.add_argument("--smoke", action="store_true", help="the cheapest path: a tiny grid, 3 torques, NEDC instead of "
+                                                         "random100, one repeat (tests)")
     args = ap.parse_args(argv)
 
     params = hevjax.load_vehicle()
     model = hevjax.reference_driver_model()
-    grid = hevjax.sdp_grid(params)
-    n_torques = 21
+    grid = (hevjax.sdp_grid(params, n_soc=5, speed_step=8.0, acceleration_step=1.0, acceleration_limit=2.0)
+            if args.smoke else hevjax.sdp_grid(params))
+    n_torques = 3 if args.smoke else 21
+    if args.smoke:
+        args.repeat = 1
     cells = int(np.prod(grid.shape))
     out = dict(machine=f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}",
                jax=jax.__version__, backend=jax.default_backend(), grid=list(grid.shape), states=cells,
@@ -148,7 +153,7 @@ def main(argv=None):
     out["policy_agreement_admissible"] = float(same[free].mean())
 
     if not args.no_random100:
-        cycles = hevjax.load_random100()
+        cycles = hevjax.load_cycles("nedc") if args.smoke else hevjax.load_random100()
         maps = {m: sdp_map_from_solution(params, model, grid, tables, sols[m], 10.0, 5e-4, n_torques) for m in sols}
         t = time.perf_counter()
         nearest, read, fb, dist = visits(params, maps[BASE], cycles)

@@ -83,10 +83,13 @@ def main():
     parser.add_argument("--json", default=None)
     parser.add_argument("--ecms-s0", type=float, default=None,
                         help="ECMS equivalence factor (default 2.6, about the mean PMP factor)")
+    parser.add_argument("--smoke", action="store_true", help="the cheapest path: NEDC and UDDS, one repeat (tests)")
     args = parser.parse_args()
+    if args.smoke:
+        args.repeat, args.numpy_cycles = 1, 1
 
     params = hevjax.load_vehicle()
-    cycles = hevjax.load_random100()
+    cycles = hevjax.load_cycles("nedc,udds") if args.smoke else hevjax.load_random100()
     steps = sum(c.n_steps for c in cycles)
     heuristic = hevjax.Heuristic.from_config()
     batch = hevjax.batch_cycles(cycles)

@@ -347,6 +347,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="docs", help="output folder; figures go to OUT/figures (default: docs)")
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the numbers as JSON ('-': stdout)")
+    parser.add_argument("--smoke", action="store_true", help="the cheapest path: random100 is not generated again "
+                                                             "(its timing reads 0) (tests)")
     args = parser.parse_args(argv)
     out = sys.stderr if args.json == "-" else sys.stdout
 
@@ -356,10 +358,10 @@ def main(argv=None) -> int:
     criteria = hevjax.Plausibility()
 
     # 5. timing first, so that the first call really includes the compilation
-    timing = []
+    timing = [0.0, 0.0] if args.smoke else []
     regenerated_ok = True
-    rounds = []
-    for n in range(2):
+    rounds = [0] if args.smoke else []
+    for n in range(0 if args.smoke else 2):
         t0 = time.perf_counter()
         cycles, gen_kinds = hevjax.generate_random100(progress=(lambda r, got, total: rounds.append(r)) if n == 0
                                                       else None)

@@ -14,6 +14,7 @@
 Run: ``python experiments/dp_examples.py`` (docs/dp.md has the output).
 """
 
+import sys
 import time
 
 import jax
@@ -192,6 +193,8 @@ if __name__ == "__main__":
     hev, engine_only = simple_hev()
     print(f"simple HEV: feasible {bool(hev.feasible)}, fuel {float(hev.total_cost):.4f} kg "
           f"(engine only {engine_only:.4f} kg), final SOC {float(hev.states[-1, 0]):.4f}")
+    if "--smoke" in sys.argv[1:]:  # the cheapest path (tests): the first two examples
+        sys.exit(0)
     t0 = time.perf_counter()
     h = three_state()
     t_all = time.perf_counter() - t0

@@ -30,16 +30,19 @@ import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax import calibrate_ecms  # noqa: E402
 from hevjax.study import BETAS as PSIS, ECMS_KPS as KPS, ECMS_KPS_FINE as KPS_FINE, smallest_meeting_soc  # noqa: E402
+from hevjax.study import sweep_table  # noqa: E402
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", default="docs")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--smoke", action="store_true", help="the cheapest path: NEDC instead of random100, s0 = "
+                                                             "2.973 (tests)")
     args = parser.parse_args()
     params = hevjax.load_vehicle()
-    cycles = hevjax.load_random100()
-    s0 = hevjax.default_ecms_factor(params)
+    cycles = hevjax.load_cycles("nedc") if args.smoke else hevjax.load_random100()
+    s0 = 2.973 if args.smoke else hevjax.default_ecms_factor(params)
     print(f"s0 (mean PMP-equivalent factor, 17 reference cycles): {s0:.4f}\n")
 
     t0 = time.perf_counter()
@@ -47,27 +50,15 @@ def main():
     sweep_s = time.perf_counter() - t0
     table = {(r["kp"], r["psi_kg_per_event"]): r for r in grid}
     print(f"42-setting sweep x 3 initial SOCs: {sweep_s:.1f} s (compilation included)\n")
-    print("| k_p | psi kg/event | l/100km | corrected | events/min | final SOC mean | final SOC min | "
-          "SOC min | SOC max | window ok | final >= 0.40 |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in grid:
-        print(f"| {r['kp']:g} | {r['psi_kg_per_event']:g} | {r['fuel_l_per_100km']:.3f} | "
-              f"{r['fuel_l_per_100km_corrected']:.3f} | {r['engine_events_per_min']:.2f} | {r['final_soc_mean']:.3f} | "
-              f"{r['final_soc_min']:.3f} | {r['soc_min']:.3f} | {r['soc_max']:.3f} | {r['soc_window_ok']} | "
-              f"{r['final_soc_ok']} |")
+    settings = (("k_p", "kp"), ("psi kg/event", "psi_kg_per_event"))
+    print(sweep_table("ecms_grid", "k_p x psi sweep", grid, settings).to_markdown())
     kp_min = {}
     for q in (5e-4, 2.5e-4):
         kp_min[q] = smallest_meeting_soc([table[(k, q)] for k in KPS], "kp", None)
         print(f"\nsmallest k_p meeting the SOC constraints (no cycle at a SOC bound, every final SOC >= 0.40) "
               f"with psi = {q:g}: {kp_min[q]}")
     fine = calibrate_ecms(params, cycles, KPS_FINE, (5e-4,), s0=s0)
-    print("\nbeyond the grid, psi = 0.0005:\n")
-    print("| k_p | l/100km | corrected | events/min | final SOC min | SOC max | window ok | final >= 0.40 |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in fine:
-        print(f"| {r['kp']:g} | {r['fuel_l_per_100km']:.3f} | {r['fuel_l_per_100km_corrected']:.3f} | "
-              f"{r['engine_events_per_min']:.2f} | {r['final_soc_min']:.3f} | {r['soc_max']:.3f} | "
-              f"{r['soc_window_ok']} | {r['final_soc_ok']} |")
+    print("\n" + sweep_table("ecms_fine", "beyond the grid, psi = 0.0005", fine, settings[:1]).to_markdown())
     if kp_min[5e-4] is None:
         kp_min["5e-4 (finer grid)"] = smallest_meeting_soc(fine, "kp", None)
         print(f"\nsmallest k_p with psi = 0.0005 on the finer grid {KPS_FINE}: {kp_min['5e-4 (finer grid)']}")

@@ -54,7 +54,14 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--dtype", default=None, choices=("float32", "float16"))
     ap.add_argument("--cached", action="store_true", help="take the fitted policy from the cache when there")
+    ap.add_argument("--smoke", action="store_true", help="the cheapest path: a tiny map, a 4-wide net fitted in 20 "
+                                                         "steps on uniform weights, NEDC (tests)")
     args = ap.parse_args(argv)
+    spec = None
+    if args.smoke:
+        spec = dataclasses.replace(hevjax.load_strategy_config().sdp, soc_points=5, speed_step=8.0,
+                                   acceleration_step=1.0, acceleration_limit=2.0, torques=3)
+        args.cycles, args.hidden, args.steps = "nedc", args.hidden or "4", args.steps or 20
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
 
     params = hevjax.load_vehicle()
@@ -66,21 +73,24 @@ def main(argv=None):
         changes["steps"] = args.steps
     if args.dtype:
         changes["dtype"] = args.dtype
+    if args.smoke:
+        changes.update(batch=64, visit_cycles=0)
     training = dataclasses.replace(training, **changes)
 
     t0 = time.perf_counter()
-    m, map_path, map_cached = cached_sdp_map(params)
+    m, map_path, map_cached = cached_sdp_map(params, spec)
     map_s = time.perf_counter() - t0
     log(f"map {map_path} ({'cached' if map_cached else 'solved'}, {map_s:.1f} s)")
 
     t1 = time.perf_counter()
     if args.cached:
-        policy, path, was_cached = hevjax.cached_sdp_policy(params, training=training, progress=log)
+        policy, path, was_cached = hevjax.cached_sdp_policy(params, spec, training=training, progress=log)
         info = hevjax.read_policy_info(path)
         weights_s = None
     else:
-        cyc = hevjax.sdp_policy_training_cycles(training.visit_cycles, training.visit_seed)
-        weights = hevjax.visit_weights(params, m, cyc)
+        cyc = (hevjax.sdp_policy_training_cycles(training.visit_cycles, training.visit_seed)
+               if training.visit_cycles else [])
+        weights = hevjax.visit_weights(params, m, cyc) if cyc else None
         weights_s = time.perf_counter() - t1
         log(f"visited-state weights: {len(cyc)} cycles (seed {training.visit_seed}), {weights_s:.1f} s")
         fields = {k: v for k, v in dataclasses.asdict(training).items() if k not in ("visit_cycles", "visit_seed")}

@@ -27,7 +27,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax import SOC_BOUND_MARGIN, run_strategy  # noqa: E402
-from hevjax.study import BETAS, EVENT_LIMIT, smallest_meeting_soc, smallest_within_events, sweep_panels  # noqa: E402
+from hevjax.study import (BETAS, EVENT_LIMIT, smallest_meeting_soc, smallest_within_events,  # noqa: E402
+                          sweep_panels, sweep_table)
 from hevjax.study import SDP_ALPHA_BETA as ALPHA_BETA, SDP_ALPHAS as ALPHAS  # noqa: E402
 
 BETA_ALPHA = 10.0  # this report's alpha for the beta sweep (reproduce takes the calibrated one)
@@ -37,11 +38,14 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", default="docs")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--smoke", action="store_true", help="the cheapest path: a tiny grid, NEDC instead of "
+                                                             "random100 (tests)")
     args = parser.parse_args()
     params = hevjax.load_vehicle()
     model = hevjax.reference_driver_model()
-    cycles = hevjax.load_random100()
-    grid = hevjax.sdp_grid(params)
+    cycles = hevjax.load_cycles("nedc") if args.smoke else hevjax.load_random100()
+    grid = (hevjax.sdp_grid(params, n_soc=5, speed_step=8.0, acceleration_step=1.0, acceleration_limit=2.0)
+            if args.smoke else hevjax.sdp_grid(params))
     lo, hi = float(params.battery.soc_min), float(params.battery.soc_max)
 
     def solve(alphas, betas, label):
@@ -55,7 +59,7 @@ def main():
         return maps, info
 
     def evaluate(m):
-        r = run_strategy(params, hevjax.SDP(map=m), cycles, name="sdp")
+        r = dict(run_strategy(params, hevjax.SDP(map=m), cycles, name="sdp"))  # a flat copy of the summary
         r.pop("per_cycle")
         r["soc_window_ok"] = bool(r["soc_min"] > lo + SOC_BOUND_MARGIN and r["soc_max"] < hi - SOC_BOUND_MARGIN)
         r["final_soc_ok"] = bool(r["final_soc_min"] >= 0.40)
@@ -68,25 +72,13 @@ def main():
     alpha_rows = [evaluate(m) for m in alpha_maps]
     beta_rows = [evaluate(m) for m in beta_maps]
 
-    head = ("| alpha | beta | l/100km | corrected | events/min | final SOC mean | final SOC min | SOC min | SOC max "
-            "| window ok | final >= 0.40 | PI iterations |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
-
-    def line(r):
-        return (f"| {r['alpha']:g} | {r['beta']:g} | {r['fuel_l_per_100km']:.3f} | {r['fuel_l_per_100km_corrected']:.3f} "
-                f"| {r['engine_events_per_min']:.2f} | {r['final_soc_mean']:.3f} | {r['final_soc_min']:.3f} "
-                f"| {r['soc_min']:.3f} | {r['soc_max']:.3f} | {r['soc_window_ok']} | {r['final_soc_ok']} "
-                f"| {r['iterations']} |")
-
-    print(f"\nalpha sweep, beta = {ALPHA_BETA:g}:\n\n{head}")
-    for r in alpha_rows:
-        print(line(r))
+    settings = (("alpha", "alpha"), ("beta", "beta"), ("PI iterations", "iterations"))
+    print("\n" + sweep_table("alpha", f"alpha sweep, beta = {ALPHA_BETA:g}", alpha_rows, settings).to_markdown())
     alpha_min = smallest_meeting_soc(alpha_rows, "alpha", None)
     print(f"\nsmallest alpha meeting the SOC constraints: {alpha_min}")
     print(f"SOC inside [0.30, 0.70] on every cycle for every alpha > 0 tried: "
           f"{all(r['soc_min'] >= lo and r['soc_max'] <= hi for r in alpha_rows)}")
-    print(f"\nbeta sweep, alpha = {BETA_ALPHA:g}:\n\n{head}")
-    for r in beta_rows:
-        print(line(r))
+    print("\n" + sweep_table("beta", f"beta sweep, alpha = {BETA_ALPHA:g}", beta_rows, settings).to_markdown())
     beta_min = smallest_within_events(beta_rows, "beta", EVENT_LIMIT)
     print(f"\nsmallest beta meeting {EVENT_LIMIT:g} events/min: {beta_min}")
     events = [r["engine_events_per_min"] for r in beta_rows]

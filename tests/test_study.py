@@ -121,3 +121,12 @@ def test_selection_rules_are_not_recoded():
                  for p in (ROOT / folder).rglob("*.py")
                  if pattern.search(p.read_text()) and "min(ok)" in p.read_text()]
     assert offenders == []
+
+
+def test_sweep_table_shows_settings_as_given_and_the_sweep_figures():
+    rows = [dict(_row(alpha=5e-4), fuel_l_per_100km=5.1, final_soc_mean=0.5, final_soc_min=0.45, soc_min=0.4,
+                 soc_max=0.6)]
+    t = study.sweep_table("alpha", "alpha sweep", rows, (("alpha", "alpha"),))
+    md = t.to_markdown().splitlines()
+    assert md[0] == "# alpha sweep" and md[2].startswith("| alpha | l/100km | corrected | events/min |")
+    assert md[4].startswith("| 0.0005 | 5.100 | 5.000 | 1.000 |") and md[4].endswith("| True | True |")

@@ -26,6 +26,7 @@ from ._calibration import (
 # the rest on first use: the command line reads the grids at start-up, and needs no more of the study
 _LAZY = {"reproduce": ("_pipeline", "reproduce"), "sweep_panels": ("_figures", "sweep_panels"),
          "Table": ("_tables", "Table"), "strategy_row": ("_tables", "strategy_row"),
+         "sweep_table": ("_tables", "sweep_table"),
          "write_tables": ("_tables", "write_tables"), "figures": ("_figures", None), "tables": ("_tables", None)}
 
 

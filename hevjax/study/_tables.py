@@ -30,6 +30,10 @@ PATHWAY_COLUMNS = (("strategy", "strategy"), ("eta_direct %", "eta_direct_pct"),
                    ("eta_indirect %", "eta_indirect_pct"), ("Z_direct %", "z_direct_pct"),
                    ("eta_powertrain %", "eta_powertrain_pct"))
 RULE_COLUMNS = MAIN_COLUMNS + (("dwell times < 20 s %", "short_dwell_share_pct"),)
+SWEEP_COLUMNS = (("l/100km", "fuel_l_per_100km"), ("corrected", CORRECTED),
+                 ("events/min", "engine_events_per_min"), ("final SOC mean", "final_soc_mean"),
+                 ("final SOC min", "final_soc_min"), ("SOC min", "soc_min"), ("SOC max", "soc_max"),
+                 ("window ok", "soc_window_ok"), ("final >= 0.40", "final_soc_ok"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +110,15 @@ def dwell_table(key: str, title: str, strategy: str, by_value: dict, values) -> 
                  short_dwell_times=by_value[v]["short_dwell_times"],
                  short_dwell_share_pct=100 * by_value[v]["short_dwell_share"]) for v in values]
     return Table(key, title, rows, DWELL_COLUMNS)
+
+
+def sweep_table(key: str, title: str, rows: list, settings=()) -> Table:
+    """A calibration sweep (:func:`hevjax.sweep` rows, or any summaries): the ``settings``
+    columns ((heading, key) pairs, e.g. ``(("alpha", "alpha"),)``) then :data:`SWEEP_COLUMNS`."""
+    columns = tuple(settings) + SWEEP_COLUMNS
+    setting = lambda v: f"{v:g}" if isinstance(v, float) else v  # noqa: E731 -- 5e-4, not 0.001
+    return Table(key, title, [{**{k: setting(r[k]) for _, k in settings}, **{k: r[k] for _, k in SWEEP_COLUMNS}}
+                              for r in rows], columns)
 
 
 def write_tables(out_dir, tables: dict) -> None:
