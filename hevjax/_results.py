@@ -1,4 +1,5 @@
-"""Typed results: what the solvers and searches return, in the style of optimistix's ``Solution``.
+"""Typed results: what the solvers and searches return, in the style of optimistix's ``Solution``
+(and :class:`hevjax.GradientCalibration`, :class:`hevjax.study.StudyCalibration` alike).
 
 Each is a frozen dataclass whose fields are the result's keys, defined once here: the CLI, the
 study and the experiments read the same names. ``to_json()`` is the JSON form (strict: no NaN);

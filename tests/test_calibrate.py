@@ -81,6 +81,9 @@ def test_gradient_calibration_is_judged_by_the_exact_strategy(params, short):
     assert r.exact["soc_window_ok"] == exact["soc_window_ok"]
     assert all(np.isfinite([h["lagrangian"], h["objective_l_per_100km"], h["max_violation"]]).all()
                for h in r.history)
+    j = r.to_json()  # a typed result: strict JSON, the controller left out
+    assert isinstance(r, hevjax.Result) and "controller" not in j and j["strategy_evaluations"] == r.strategy_evaluations
+    assert json.loads(json.dumps(j, allow_nan=False))["exact"]["strategy"] == "ecms"
 
 
 @pytest.mark.parametrize("kwargs, match", [

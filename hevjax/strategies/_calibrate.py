@@ -48,6 +48,8 @@ import numpy as np
 
 from ._control import admissible, demand_impossible, least_unmet
 from .._derived import cached_ecms_factor
+from .._io import strict_json
+from .._results import Result
 from ._ecms import ECMS
 from ..model._powertrain import (
     PowertrainState,
@@ -290,9 +292,10 @@ def _bucket_lagrangian(z, relaxation, params, speed, slope, n_steps, temperature
 _bucket_value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(_bucket_lagrangian, has_aux=True))
 
 
-@dataclasses.dataclass(frozen=True)
-class GradientCalibration:
-    """Result of :func:`calibrate_ecms_gradient` / :func:`calibrate_heuristic_gradient` (host values)."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class GradientCalibration(Result):
+    """Result of :func:`calibrate_ecms_gradient` / :func:`calibrate_heuristic_gradient` (host values);
+    ``to_json()`` leaves out the controller (a pytree) and adds ``strategy_evaluations``."""
 
     parameters: dict  # the calibrated parameters, SI (ECMS: s0, kp, psi; heuristic: its thresholds)
     controller: object  # the exact controller with them
@@ -309,6 +312,10 @@ class GradientCalibration:
     def strategy_evaluations(self) -> int:
         """Runs of one setting over the whole cycle set from one initial SOC, relaxed or exact."""
         return self.gradient_evaluations * self.runs_per_gradient + self.exact_evaluations
+
+    def to_json(self) -> dict:
+        out = {k: getattr(self, k) for k in self.keys() if k != "controller"}
+        return strict_json(dict(out, strategy_evaluations=self.strategy_evaluations))
 
     def __getattr__(self, name):  # r.s0, r.kp, r.psi, r.soc_low, ...
         parameters = self.__dict__.get("parameters", {})
