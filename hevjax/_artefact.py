@@ -90,13 +90,13 @@ def read_cached(path: str, load: Callable, action: str, check: Callable | None =
         return None  # valid but stale (other fingerprints): rebuild
 
 
-def write_cached(path: str, what: str, save: Callable) -> None:
+def write_cached(path: str, what: str, save: Callable, used: str = "the result") -> None:
     """``save(path)``; an unwritable cache costs the next run the work, never this run's result: a
-    :class:`CacheWarning` instead of an ``OSError``."""
+    :class:`CacheWarning` (``"...; {used} is used but not cached"``) instead of an ``OSError``."""
     try:
         save(path)  # atomic: a unique temporary file, then a rename
     except OSError as err:
-        warnings.warn(f"{what} cache entry {path!r} cannot be written ({err.strerror or err}); the result is used "
+        warnings.warn(f"{what} cache entry {path!r} cannot be written ({err.strerror or err}); {used} is used "
                       "but not cached", CacheWarning, stacklevel=3)
 
 

@@ -243,8 +243,8 @@ def _calibrate(args) -> int:
     results = calibrate_ecms(params, cycles, kps, psis, s0=args.s0,
                              progress=lambda r, n: log(f"  sweep from initial SOC {r}/{n} done"))
     _emit(args, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles), settings=results),
-          (("kp", "kp", 6, ".3g"), ("psi", "psi_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
-          + CONSTRAINT_COLUMNS, results)
+          ((("kp", "kp", 6, ".3g"), ("psi", "psi_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
+           + CONSTRAINT_COLUMNS, results))
     return 0
 
 
@@ -271,8 +271,8 @@ def _calibrate_gradient(args, log) -> int:
                strategy_evaluations=r.strategy_evaluations, restorations=r.restorations,
                wall_s=r.wall_s, compile_s=r.compile_s, history=r.history, exact=e)
     row = dict(e, s0=r.s0, kp=r.kp, psi=r.psi, strategy_evaluations=r.strategy_evaluations, wall_s=r.wall_s)
-    _emit(args, out, (("s0", "s0", 7, ".4f"), ("kp", "kp", 6, ".3f"), ("psi", "psi", 8, ".2g")) + FUEL_COLUMNS
-          + SOC_COLUMNS[1:] + CONSTRAINT_COLUMNS + GRADIENT_COLUMNS, [row])
+    _emit(args, out, ((("s0", "s0", 7, ".4f"), ("kp", "kp", 6, ".3f"), ("psi", "psi", 8, ".2g")) + FUEL_COLUMNS
+                      + SOC_COLUMNS[1:] + CONSTRAINT_COLUMNS + GRADIENT_COLUMNS, [row]))
     return 0
 
 
@@ -302,9 +302,9 @@ def _calibrate_heuristic(args) -> int:
                compile_s=r.compile_s, history=r.history, exact=e)
     row = dict(e, **r.parameters, engine_min_power_kw=r.parameters["engine_min_power"] / 1e3,
                strategy_evaluations=r.strategy_evaluations, wall_s=r.wall_s)
-    _emit(args, out, (("soc_low", "soc_low", 7, ".4f"), ("soc_high", "soc_high", 8, ".4f"),
-                      ("P_min kW", "engine_min_power_kw", 8, ".3f"), ("a_max", "acceleration_max", 5, ".2f"))
-          + FUEL_COLUMNS + CONSTRAINT_COLUMNS + GRADIENT_COLUMNS, [row])
+    _emit(args, out, ((("soc_low", "soc_low", 7, ".4f"), ("soc_high", "soc_high", 8, ".4f"),
+                       ("P_min kW", "engine_min_power_kw", 8, ".3f"), ("a_max", "acceleration_max", 5, ".2f"))
+                      + FUEL_COLUMNS + CONSTRAINT_COLUMNS + GRADIENT_COLUMNS, [row]))
     return 0
 
 
@@ -324,8 +324,8 @@ def _calibrate_sdp(args) -> int:
     results = calibrate_sdp(params, cycles, alphas, betas, spec=spec,
                             progress=lambda what, i, n: log(f"  {what} {i}/{n} done"))
     _emit(args, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles), settings=results),
-          (("alpha", "alpha", 6, ".3g"), ("beta", "beta_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
-          + CONSTRAINT_COLUMNS, results)
+          ((("alpha", "alpha", 6, ".3g"), ("beta", "beta_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
+           + CONSTRAINT_COLUMNS, results))
     return 0
 
 

@@ -594,7 +594,7 @@ def cached_sdp_map(params, spec=None, model: DriverModel | None = None, progress
     grid = sdp_grid(params, n_soc=spec.soc_points, speed_step=spec.speed_step,
                     acceleration_step=spec.acceleration_step, acceleration_limit=spec.acceleration_limit)
     m, _ = sdp_solve(params, model, grid, alpha=spec.alpha, beta=spec.beta, n_torques=spec.torques, progress=progress)
-    write_cached(path, "SDP map", lambda p: save_sdp_map(m, p))
+    write_cached(path, "SDP map", lambda p: save_sdp_map(m, p), "the map")
     return m, path, False
 
 

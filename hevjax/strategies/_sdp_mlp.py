@@ -601,5 +601,5 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
     policy, info = fit_sdp_policy(m, params, weights=weights, progress=lambda s, loss: say(
         f"  step {s}: loss {loss:.4f}"), **fields)
     info = dict(info, training=dataclasses.asdict(training), sizes=size_report(policy, m))
-    write_cached(path, "SDP policy", lambda p: save_sdp_policy(policy, p, info))
+    write_cached(path, "SDP policy", lambda p: save_sdp_policy(policy, p, info), "the policy")
     return policy, path, False
