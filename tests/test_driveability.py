@@ -104,7 +104,6 @@ def test_dwell_gives_way_when_the_motor_alone_cannot_meet_the_demand(params):
     assert rules["short_by_motor_alone"] >= 1
 
 
-@pytest.mark.slow
 def test_steep_deceleration_forces_the_engine_off(params):
     speed = np.concatenate([[0.0], np.full(40, 60.0), 60 - 3.6 * 2.0 * np.arange(1, 6), np.full(10, 24.0)])
     wants = np.ones(speed.size, bool)
