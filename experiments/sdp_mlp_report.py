@@ -141,7 +141,7 @@ def main(argv=None):
     print(f"SDP-MLP vs SDP: corrected fuel {diff['fuel_corrected_pct']:+.3f} %, raw {diff['fuel_raw_pct']:+.3f} %; "
           f"acceptance {acceptance}")
     write_json(args.out, report)
-    return 0 if acceptance["all"] else 1
+    return 0 if acceptance["all"] or args.smoke else 1  # a 20-step smoke fit is not meant to pass
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 # script -> its cheapest path (arguments; "{tmp}" is a fresh folder)
 SMOKE = {
-    "bench_devices.py": ["--only", "compare", "--cycles", "nedc", "--strategies", "heuristic", "--repeat", "0"],
+    "bench_devices.py": ["--only", "compare", "--cycles", "nedc", "--strategies", "heuristic", "--repeat", "1"],
     "bench_ecms.py": ["--smoke"],
     "bench_generate.py": ["--smoke"],
     "bench_optimal.py": ["--smoke"],
