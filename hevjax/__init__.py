@@ -20,7 +20,7 @@ from .strategies._calibrate import (
     relaxed_step,
 )
 from ._artefact import ArtefactError, CacheWarning
-from ._results import DPSolution, PMPSolution, PsiMatch, Result, StrategySummary
+from ._results import DPSolution, PMPSolution, PsiMatch, Result, SDPSolveInfo, StrategySummary
 from ._cache import (
     cache_dir,
     cache_info,

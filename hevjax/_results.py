@@ -93,6 +93,22 @@ class PsiMatch(Result):
     matched: np.ndarray
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class SDPSolveInfo(Result):
+    """How :func:`hevjax.sdp_solve` went: ``build_s`` (the stage tables and the driver chain, s),
+    ``solve_s`` (policy iteration, compilation included, s), ``states`` and ``controls`` of the
+    grid, ``fallback_states`` (states without an admissible control), ``evaluation`` (the policy
+    evaluation method) and ``products`` (sweeps under a policy, per map; -1 where not counted)."""
+
+    build_s: float
+    solve_s: float
+    states: int
+    controls: int
+    fallback_states: int
+    evaluation: str
+    products: list
+
+
 _UNSET_WHEN_NONE = ("soc_window_ok", "final_soc_ok", "wall_s")  # left out of the JSON until set
 GAIN_KEYS = ("gain_vs_thermal_pct", "gain_vs_thermal_pct_cycle_mean")
 

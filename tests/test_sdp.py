@@ -210,6 +210,7 @@ def test_sdp_evaluations_agree_on_a_small_grid(params, small, small_maps):
     grid, model = small
     maps, info = small_maps
     assert info["evaluation"] == "krylov" and all(n > 0 for n in info["products"])
+    assert isinstance(info, hevjax.SDPSolveInfo) and info.to_json()["products"] == info.products
     old, old_info = hevjax.sdp_solve(params, model, grid, alpha=10.0, beta=1e-3, n_torques=6, evaluation="jax-gmres")
     assert int(old.result) == hevjax.PIResult.CONVERGED and old_info["products"] == [-1]
     new = maps[1]

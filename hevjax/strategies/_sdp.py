@@ -64,6 +64,7 @@ from .._artefact import (
 )
 from ._control import AbstractController, admissible, enforce
 from .._limits import check_memory, sdp_memory_bytes
+from .._results import SDPSolveInfo
 from ..cycles._markov import DriverModel
 from ._pmp import _UNMET
 from ..solvers._policy_iteration import AbstractMDP, PIResult, PISolution, policy_iteration
@@ -453,9 +454,10 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
     Before anything is allocated the memory the grid needs is estimated and checked against
     ``memory_limit_gb`` (default ``$HEVJAX_MEMORY_LIMIT_GB`` or 8 GiB; :mod:`hevjax._limits`).
 
-    Returns ``(maps, info)``: an :class:`SDPMap` (a list for a batch); ``info`` holds
-    ``build_s``, ``solve_s`` (compilation included), ``states``, ``controls``, ``fallback_states``,
-    ``evaluation`` and ``products`` (sweeps under a policy, per map; -1 where not counted).
+    Returns ``(maps, info)``: an :class:`SDPMap` (a list for a batch); ``info`` is a
+    :class:`hevjax.SDPSolveInfo`: ``build_s``, ``solve_s`` (compilation included), ``states``,
+    ``controls``, ``fallback_states``, ``evaluation`` and ``products`` (sweeps under a policy, per
+    map; -1 where not counted).
     """
     import time
 
@@ -511,9 +513,9 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
     solve_s = time.perf_counter() - t1
     maps = [sdp_map_from_solution(params, model, grid, tables, s, a, b, n_torques)
             for s, a, b in zip(sols, a_arr, b_arr)]
-    info = dict(build_s=build_s, solve_s=solve_s, states=int(np.prod(grid.shape)), controls=candidate_count(n_torques),
-                fallback_states=int(np.asarray(tables.fallback).sum()), evaluation=evaluation,
-                products=[int(s.products) for s in sols])
+    info = SDPSolveInfo(build_s=build_s, solve_s=solve_s, states=int(np.prod(grid.shape)),
+                        controls=candidate_count(n_torques), fallback_states=int(np.asarray(tables.fallback).sum()),
+                        evaluation=evaluation, products=[int(s.products) for s in sols])
     return (maps if batch else maps[0]), info
 
 
