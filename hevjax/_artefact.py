@@ -230,12 +230,13 @@ def _check_format(found, path, what, format, remedy):
         raise ArtefactError(what, path, problem)
 
 
-def load_tree(path: "str | os.PathLike", what: str, format: str, schema: Mapping[str, "Field"],
+def load_tree(path: "str | os.PathLike", what: str, format: str, schema: "Mapping[str, Field] | Callable",
               skeleton: Callable[[dict, dict], object], *, metadata: Mapping[str, Callable] | None = None,
               remedy: str = ""):
     """The pytree of an artefact written by :func:`save_tree`, every check passed: the file
     (:func:`read_leaves`), ``metadata`` (``{key: check}``, :func:`check_metadata`), the leaves
-    against ``schema`` (:func:`check_arrays`; no leaf outside it), then
+    against ``schema`` (:func:`check_arrays`; no leaf outside it; a callable: ``schema(metadata)``,
+    for leaves that follow from the checked metadata), then
     :func:`equinox.tree_deserialise_leaves` into ``skeleton(metadata, leaves)`` (a tree of
     placeholders, :func:`placeholder`; see :func:`module_skeleton`), its leaves then made JAX
     arrays (``jnp.asarray``, as the arrays hevjax computes). Returns ``(tree, metadata, leaves)``."""
@@ -247,6 +248,8 @@ def load_tree(path: "str | os.PathLike", what: str, format: str, schema: Mapping
     raw = read_leaves(p, what, format, remedy)
     if metadata is not None:
         check_metadata(raw.metadata, metadata, p, what)
+    if callable(schema):
+        schema = schema(raw.metadata)
     check_arrays(raw.leaves, schema, p, what)
     extra = [n for n in raw.leaves if n not in schema]
     if extra:

@@ -45,13 +45,11 @@ from .._artefact import (
     ArtefactError,
     Field,
     check_fingerprint,
-    check_metadata,
     integer,
     is_text,
     load_tree,
     one_of,
     read_cached,
-    read_leaves,
     save_tree,
     static_fields,
     tree_skeleton,
@@ -541,10 +539,8 @@ def _read(path) -> tuple[SDPPolicy, dict]:
     problem): readable, format :data:`POLICY_FORMAT`, checksum, the metadata, the layers' finite
     weights with chaining shapes, ``lo < hi``."""
     p = os.fspath(path)
-    raw = read_leaves(p, "SDP policy", POLICY_FORMAT, remedy="refit the policy (fit_sdp_policy)")
-    check_metadata(raw.metadata, _POLICY_METADATA, p, "SDP policy")
-    policy, meta, f = load_tree(p, "SDP policy", POLICY_FORMAT, _policy_schema(raw.metadata["n_layers"]),
-                                _policy_skeleton, remedy="refit the policy (fit_sdp_policy)")
+    policy, meta, f = load_tree(p, "SDP policy", POLICY_FORMAT, lambda meta: _policy_schema(meta["n_layers"]),
+                                _policy_skeleton, metadata=_POLICY_METADATA, remedy="refit the policy (fit_sdp_policy)")
     if not np.all(f["net.lo"] < f["net.hi"]):
         raise ArtefactError("SDP policy", p, f"has input bounds lo {f['net.lo'].tolist()} not below hi "
                                              f"{f['net.hi'].tolist()}")
