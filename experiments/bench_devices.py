@@ -127,12 +127,12 @@ def bench_sdp(params) -> dict:
     _log("sdp: solving ...")
     sol, out["run_s"] = _timed(lambda: compiled(mdp, a, b, pi0))
     it = int(sol.iterations)
-    out.update(iterations=it, result=hevjax.PIResult.describe(sol.result), residual=float(sol.residual),
+    out.update(iterations=it, result=hevjax.PIResult[sol.result], residual=float(sol.residual),
                cells_per_s=cells / out["run_s"], cell_iterations_per_s=cells * it / out["run_s"])
     _log("sdp: hevjax.sdp_solve (whole call) ...")
     (m, info), wall = _timed(lambda: hevjax.sdp_solve(params, model, grid, alpha=10.0, beta=5e-4))
     out["sdp_solve"] = dict(wall_s=wall, build_s=info["build_s"], solve_s_compile_included=info["solve_s"],
-                            iterations=int(m.iterations), result=int(m.result))
+                            iterations=int(m.iterations), result=hevjax.pi_result_code(m.result))
     _log(f"sdp: compile {out['compile_s']:.2f} s, run {out['run_s']:.2f} s ({it} iterations), "
          f"sdp_solve {wall:.2f} s")
     return out

@@ -140,7 +140,7 @@ def main(argv=None):
     for method in (NEW, BASE):
         s = sols[method]
         out[method] = dict(compile_s=out.pop(f"{method}_compile_s"), run_s=runs[method], run_min_s=min(runs[method]),
-                           iterations=int(s.iterations), result=hevjax.PIResult.describe(s.result),
+                           iterations=int(s.iterations), result=hevjax.PIResult[s.result],
                            residual=float(s.residual), products=int(s.products),
                            improvement=float(np.nanmin(np.asarray(s.improvement_history))))
     pn, pb = np.asarray(sols[NEW].policy), np.asarray(sols[BASE].policy)

@@ -27,7 +27,7 @@ import hevjax  # noqa: E402
 hevjax.default_compilation_cache()  # on unless HEVJAX_COMPILATION_CACHE=0 (hevjax cache clear empties it)
 from hevjax import save_figure, write_json  # noqa: E402
 
-from hevjax.study import BETAS as PSIS, ECMS_KPS as KPS, meets_soc_constraints  # noqa: E402
+from hevjax.study import BETAS as PSIS, ECMS_KPS as KPS, lowest_fuel_meeting_soc, meets_soc_constraints  # noqa: E402
 
 
 def heuristic_part(params, cycles, s0, log, schedule=None) -> dict:
@@ -93,7 +93,7 @@ def main() -> int:
     grid = hevjax.calibrate_ecms(params, cycles, kps, psis, s0=s0)
     grid_s = time.perf_counter() - t0
     ok = [r for r in grid if meets_soc_constraints(r)]
-    best = min(ok or grid, key=lambda r: r["fuel_l_per_100km_corrected"])  # none meeting them: the lowest fuel
+    best = lowest_fuel_meeting_soc(grid)  # the study's rule (none meeting the constraints: the lowest fuel)
     log(f"grid: {len(grid)} settings in {grid_s:.1f} s; best meeting the constraints k_p {best['kp']}, psi "
         f"{best['psi_kg_per_event']}: {best['fuel_l_per_100km_corrected']:.4f} l/100km corrected")
 

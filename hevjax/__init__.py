@@ -85,8 +85,10 @@ from .solvers._policy_iteration import (
     TabularMDP,
     evaluate_policy,
     evaluate_policy_krylov,
+    pi_result,
     policy_iteration,
 )
+from .solvers._policy_iteration import result_code as pi_result_code
 from .strategies._sdp import (
     SDP,
     SDP_GMRES_CYCLES,

@@ -451,7 +451,7 @@ def _sdp_solve(args) -> int:
     from .model._config import load_strategy_config
     from .cycles._markov import load_driver_model
     from .model._params import load_vehicle
-    from .solvers._policy_iteration import PIResult
+    from .solvers._policy_iteration import PIResult, result_code
     from .strategies._sdp import save_sdp_map, sdp_grid, sdp_solve
 
     log = _log(args)
@@ -478,7 +478,7 @@ def _sdp_solve(args) -> int:
 
     m, info = sdp_solve(params, model, grid, alpha=alpha, beta=beta, n_torques=spec.torques, progress=progress)
     save_sdp_map(m, args.out)
-    summary = dict(out=str(args.out), result=PIResult.describe(m.result), iterations=int(m.iterations),
+    summary = dict(out=str(args.out), result=PIResult[m.result], iterations=int(m.iterations),
                    improvement_history=[float(x) for x in m.improvement_history[: int(m.iterations)]],
                    alpha=float(alpha), beta_kg_per_event=float(beta), grid=list(grid.shape),
                    wall_s=time.perf_counter() - t0, **info,
@@ -486,7 +486,7 @@ def _sdp_solve(args) -> int:
     shown = {k: summary[k] for k in ("result", "iterations", "states", "controls", "fallback_states", "build_s",
                                       "solve_s", "out")}
     _emit(args, summary, *_key_lines(shown, "{key:18s} {value:.2f}", "{key:18s} {value}"))
-    return 0 if int(m.result) == PIResult.CONVERGED else 1
+    return 0 if result_code(m.result) == 0 else 1  # 0: converged
 
 
 def _grid_text(values) -> str:

@@ -295,8 +295,8 @@ def test_map_cost_to_go_is_finite_unless_the_solver_says_not(map_file):
     _rewrite(map_file, MAP_FORMAT, cost_to_go=j)
     with _raises(map_file, r"has 1 non-finite value in array 'cost_to_go' \(result 'converged'\)"):
         hevjax.load_sdp_map(map_file)
-    _rewrite(map_file, MAP_FORMAT, result=np.asarray(hevjax.PIResult.NOT_FINITE, raw["result"].dtype))
-    assert int(hevjax.load_sdp_map(map_file).result) == hevjax.PIResult.NOT_FINITE
+    _rewrite(map_file, MAP_FORMAT, result=np.asarray(hevjax.pi_result_code(hevjax.PIResult.not_finite), raw["result"].dtype))
+    assert bool(hevjax.load_sdp_map(map_file).result == hevjax.PIResult.not_finite)
 
 
 # --- the SDP policy ---------------------------------------------------------------------------

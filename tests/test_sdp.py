@@ -48,7 +48,7 @@ def _check_exact_and_optimal(seed, n_states, n_controls):
     cost, p = _random_mdp(seed, n_states, n_controls)
     sol = hevjax.policy_iteration(hevjax.TabularMDP(cost=jnp.asarray(cost), transition=jnp.asarray(p)),
                                   tolerance=1e-12, evaluation_tolerance=1e-10)
-    assert int(sol.result) == hevjax.PIResult.CONVERGED
+    assert bool(sol.result == hevjax.PIResult.converged)
     policy = np.asarray(sol.policy)
     j = np.asarray(sol.cost_to_go)
     np.testing.assert_allclose(j, _exact(cost, p, policy), rtol=0, atol=1e-6)
@@ -68,8 +68,8 @@ def test_policy_iteration_reports_max_iterations():
     worst = np.argmax(np.where(np.isinf(cost), -1, cost), axis=1)
     sol = hevjax.policy_iteration(mdp, max_iterations=1, initial_policy=worst)
     if int(sol.iterations) == 1 and int(np.asarray(sol.changed_history)[0]) > 0:
-        assert int(sol.result) == hevjax.PIResult.MAX_ITERATIONS
-    assert hevjax.PIResult.describe(sol.result) in ("converged", "max_iterations reached")
+        assert bool(sol.result == hevjax.PIResult.max_iterations)
+    assert hevjax.PIResult[sol.result] in ("converged", "max_iterations reached")
 
 
 def test_vmap_over_problems_equals_a_loop():
@@ -93,7 +93,7 @@ def test_both_evaluations_find_the_same_optimum_on_random_mdps():
         new = hevjax.policy_iteration(mdp, tolerance=1e-12, evaluation_tolerance=1e-10)
         old = hevjax.policy_iteration(mdp, tolerance=1e-12, evaluation_tolerance=1e-10, evaluation="jax-gmres")
         for sol in (new, old):
-            assert int(sol.result) == hevjax.PIResult.CONVERGED and float(sol.residual) <= 1e-10
+            assert bool(sol.result == hevjax.PIResult.converged) and float(sol.residual) <= 1e-10
         np.testing.assert_array_equal(np.asarray(new.policy), np.asarray(old.policy))
         np.testing.assert_allclose(np.asarray(new.cost_to_go), _exact(cost, p, np.asarray(new.policy)), atol=1e-8)
         assert int(new.products) > 0 and int(old.products) == -1
@@ -163,7 +163,7 @@ def test_model_gear_is_neutral_at_standstill_and_valid(params):
 def test_sdp_solves_and_converges_on_a_small_grid(small_maps):
     maps, info = small_maps
     for m in maps:
-        assert int(m.result) == hevjax.PIResult.CONVERGED
+        assert bool(m.result == hevjax.PIResult.converged)
         assert np.all(np.isfinite(np.asarray(m.cost_to_go))) and np.all(np.asarray(m.cost_to_go) >= 0)
         on = np.asarray(m.engine_on)
         assert np.all(np.asarray(m.engine_torque)[~on] == 0)
@@ -212,7 +212,7 @@ def test_sdp_evaluations_agree_on_a_small_grid(params, small, small_maps):
     assert info["evaluation"] == "krylov" and all(n > 0 for n in info["products"])
     assert isinstance(info, hevjax.SDPSolveInfo) and info.to_json()["products"] == info.products
     old, old_info = hevjax.sdp_solve(params, model, grid, alpha=10.0, beta=1e-3, n_torques=6, evaluation="jax-gmres")
-    assert int(old.result) == hevjax.PIResult.CONVERGED and old_info["products"] == [-1]
+    assert bool(old.result == hevjax.PIResult.converged) and old_info["products"] == [-1]
     new = maps[1]
     same = (np.asarray(new.engine_on) == np.asarray(old.engine_on)) & np.isclose(
         np.asarray(new.engine_torque), np.asarray(old.engine_torque), rtol=0, atol=1e-9)

@@ -34,7 +34,6 @@ problems in one call.
 from __future__ import annotations
 
 import abc
-import enum
 
 import equinox as eqx
 import jax
@@ -44,18 +43,33 @@ from jaxtyping import Array, Float, Int
 EVALUATIONS = ("krylov", "jax-gmres")  # policy-evaluation methods of policy_iteration
 
 
-class PIResult(enum.IntEnum):
-    """Result codes of :func:`policy_iteration`."""
+class PIResult(eqx.Enumeration):
+    """Result codes of :func:`policy_iteration` (an ``eqx.Enumeration``: compare items with
+    ``==``, read the message with ``PIResult[item]``; :func:`result_code` gives the stored integer)."""
 
-    CONVERGED = 0  # improvement below tolerance, policy stable, its evaluation within evaluation_tolerance
-    MAX_ITERATIONS = 1  # stopped at max_iterations
-    EVALUATION_FAILED = 2  # out of iterations, the last policy evaluation short of the residual asked of it
-    NOT_FINITE = 3  # a non-finite cost-to-go (an inadmissible control was chosen)
+    converged = "converged"  # improvement below tolerance, policy stable, its evaluation within evaluation_tolerance
+    max_iterations = "max_iterations reached"  # stopped at max_iterations
+    # out of iterations, the last policy evaluation short of the residual asked of it
+    evaluation_failed = "policy evaluation did not converge"
+    not_finite = "non-finite cost-to-go"  # an inadmissible control was chosen
 
-    @classmethod
-    def describe(cls, code) -> str:
-        return {0: "converged", 1: "max_iterations reached", 2: "policy evaluation did not converge",
-                3: "non-finite cost-to-go"}[int(code)]
+
+PI_RESULTS = (PIResult.converged, PIResult.max_iterations, PIResult.evaluation_failed, PIResult.not_finite)
+
+
+def result_code(item) -> int:
+    """The integer of a concrete :class:`PIResult` item (0 converged, 1 max_iterations,
+    2 evaluation_failed, 3 not_finite: the code stored in SDP map files and JSON)."""
+    return next(i for i, r in enumerate(PI_RESULTS) if bool(r == item))
+
+
+def pi_result(code):
+    """The :class:`PIResult` item of an integer code (concrete or traced; see :func:`result_code`)."""
+    code = jnp.asarray(code)
+    out = PI_RESULTS[-1]
+    for i in range(len(PI_RESULTS) - 2, -1, -1):
+        out = PIResult.where(code == i, PI_RESULTS[i], out)
+    return out
 
 
 class AbstractMDP(eqx.Module):
@@ -103,7 +117,7 @@ class PISolution(eqx.Module):
     ``cost_to_go`` shape ``S``; ``policy`` int32 shape ``S`` (control index);
     ``improvement_history[i]``: the cost improvement found after evaluation ``i``
     (``nan`` past ``iterations``); ``residual``: of the last evaluation;
-    ``result``: a :class:`PIResult` code; ``products``: sweeps under a policy (operator
+    ``result``: a :class:`PIResult` item; ``products``: sweeps under a policy (operator
     products) spent in all evaluations (``-1``: not counted, ``"jax-gmres"``).
     """
 
@@ -113,7 +127,7 @@ class PISolution(eqx.Module):
     improvement_history: Float[Array, " max_iterations"]
     changed_history: Int[Array, " max_iterations"]
     residual: Float[Array, ""]
-    result: Int[Array, ""]
+    result: PIResult
     products: Int[Array, ""]
 
 
@@ -274,7 +288,7 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
     nan = jnp.full(max_iterations, jnp.nan, j0.dtype)
     init = dict(j=j0, pi=pi0, it=jnp.zeros((), jnp.int32), hist=nan, changed=jnp.full(max_iterations, -1, jnp.int32),
                 res=res0, asked=jnp.full((), jnp.inf, res0.dtype),  # the residual the last evaluation was asked for
-                done=jnp.zeros((), bool), code=jnp.int32(PIResult.MAX_ITERATIONS), products=n0)
+                done=jnp.zeros((), bool), code=PIResult.max_iterations, products=n0)
 
     def cond(s):
         return (~s["done"]) & (s["it"] < max_iterations)
@@ -297,16 +311,17 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
         j, res, n = jax.lax.cond(stable, lambda: (s["j"], s["res"], jnp.zeros((), jnp.int32)),
                                  lambda: evaluate(pi, best, asked))
         finite = jnp.all(jnp.isfinite(j))
-        code = jnp.where(~finite, PIResult.NOT_FINITE, jnp.where(stable, PIResult.CONVERGED, PIResult.MAX_ITERATIONS))
+        code = PIResult.where(~finite, PIResult.not_finite,
+                              PIResult.where(stable, PIResult.converged, PIResult.max_iterations))
         return dict(j=j, pi=pi, it=s["it"] + 1, hist=s["hist"].at[s["it"]].set(improvement),
                     changed=s["changed"].at[s["it"]].set(changed), res=res, asked=jnp.where(stable, s["asked"], asked),
-                    done=stable | ~finite, code=code.astype(jnp.int32),
+                    done=stable | ~finite, code=code,
                     products=jnp.where(krylov, s["products"] + n, -1).astype(jnp.int32))
 
     s = jax.lax.while_loop(cond, body, init)
-    code = jnp.where(jnp.all(jnp.isfinite(j0)) | s["done"], s["code"], PIResult.NOT_FINITE)
+    code = PIResult.where(jnp.all(jnp.isfinite(j0)) | s["done"], s["code"], PIResult.not_finite)
     # out of iterations with the last evaluation short of the residual it was asked for: it is what failed
-    code = jnp.where((code == PIResult.MAX_ITERATIONS) & (s["res"] > s["asked"]), PIResult.EVALUATION_FAILED, code)
+    code = PIResult.where((code == PIResult.max_iterations) & (s["res"] > s["asked"]), PIResult.evaluation_failed, code)
     return PISolution(cost_to_go=s["j"], policy=s["pi"], iterations=s["it"], improvement_history=s["hist"],
-                      changed_history=s["changed"], residual=s["res"], result=code.astype(jnp.int32),
+                      changed_history=s["changed"], residual=s["res"], result=code,
                       products=s["products"])

@@ -67,7 +67,7 @@ from .._limits import check_memory, sdp_memory_bytes
 from .._results import SDPSolveInfo
 from ..cycles._markov import DriverModel
 from ._pmp import _UNMET
-from ..solvers._policy_iteration import AbstractMDP, PIResult, PISolution, policy_iteration
+from ..solvers._policy_iteration import AbstractMDP, PIResult, PISolution, pi_result, policy_iteration, result_code
 from ..model._powertrain import (
     Control,
     PowertrainState,
@@ -383,7 +383,8 @@ class SDPMap(eqx.Module):
     provenance. Arrays have the grid's shape ``(nx, nv, na, 2)`` (``e`` last: 0 off, 1 on).
 
     ``engine_on``/``engine_torque`` [N m]: the optimal control; ``cost_to_go`` [kg];
-    ``fallback``: states without an admissible control; ``result``: a :class:`PIResult` code.
+    ``fallback``: states without an admissible control; ``result``: a :class:`PIResult` item
+    (stored in the file as its integer code, :func:`~hevjax.solvers._policy_iteration.result_code`).
     """
 
     grid: SDPGrid
@@ -393,7 +394,7 @@ class SDPMap(eqx.Module):
     fallback: Bool[Array, "nx nv na"]
     alpha: Float[Array, ""]
     beta: Float[Array, ""]
-    result: Int[Array, ""]
+    result: PIResult
     iterations: Int[Array, ""]
     improvement_history: Float[Array, " max_iterations"]
     n_torques: int = eqx.field(static=True)
@@ -521,8 +522,10 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
 
 def save_sdp_map(sdp_map: SDPMap, path: "str | os.PathLike") -> None:
     """Write the map (atomically, with a checksum: :func:`hevjax._artefact.save_tree`): its
-    arrays, and its static fields (``n_torques``, the fingerprints) as metadata."""
-    save_tree(path, MAP_FORMAT, sdp_map, static_fields(sdp_map))
+    arrays (``result`` as its integer code), and its static fields (``n_torques``, the
+    fingerprints) as metadata."""
+    stored = eqx.tree_at(lambda m: m.result, sdp_map, np.asarray(result_code(sdp_map.result), np.int32))
+    save_tree(path, MAP_FORMAT, stored, static_fields(sdp_map))
 
 
 _STATE = ("nx", "nv", "na", 2)
@@ -532,11 +535,11 @@ MAP_SCHEMA = {  # what load_sdp_map checks, in this order (the leaves of SDPMap)
     "grid.acceleration": Field(FLOAT, ("na",), finite=True, check=increasing),
     "engine_on": Field(BOOL, _STATE),
     "engine_torque": Field(FLOAT, _STATE, finite=True, check=within(0.0)),
-    "cost_to_go": Field(FLOAT, _STATE),  # finite unless result is NOT_FINITE: checked in load_sdp_map
+    "cost_to_go": Field(FLOAT, _STATE),  # finite unless result is not_finite: checked in load_sdp_map
     "fallback": Field(BOOL, _STATE[:3]),
     "alpha": Field(FLOAT, (), finite=True, check=within(0.0)),
     "beta": Field(FLOAT, (), finite=True, check=within(0.0)),
-    "result": Field(INT, (), check=one_of(*(int(r) for r in PIResult))),
+    "result": Field(INT, (), check=one_of(*range(len(PIResult)))),  # the PIResult item's integer code
     "iterations": Field(INT, (), check=within(0)),
     "improvement_history": Field(FLOAT, ("max_iterations",)),  # nan past the iterations
 }
@@ -552,14 +555,16 @@ def load_sdp_map(path: "str | os.PathLike", params=None, model: DriverModel | No
     re-solve), its checksum matches, its metadata (:data:`MAP_METADATA`) is valid, and every leaf
     of :data:`MAP_SCHEMA` is present with its dtype and a shape consistent with the grids (``(len(soc), len(speed), len(acceleration), 2)``),
     the grids strictly increasing, the torques finite and ``>= 0``, and the cost-to-go finite
-    unless the solver's ``result`` says it is not (:attr:`PIResult.NOT_FINITE`)."""
+    unless the solver's ``result`` says it is not (``PIResult.not_finite``)."""
     p = os.fspath(path)
     m, _, f = load_tree(p, "SDP map", MAP_FORMAT, MAP_SCHEMA, lambda meta, leaves: module_skeleton(SDPMap, leaves, meta),
                         metadata=MAP_METADATA, remedy="re-solve the map (hevjax sdp solve)")
+    result = pi_result(int(f["result"]))
+    m = eqx.tree_at(lambda m: m.result, m, result)
     bad = int(np.size(f["cost_to_go"]) - np.count_nonzero(np.isfinite(f["cost_to_go"])))
-    if bad and int(f["result"]) != PIResult.NOT_FINITE:
+    if bad and not bool(result == PIResult.not_finite):
         raise ArtefactError("SDP map", p, f"has {bad} non-finite value{'s' if bad > 1 else ''} in array "
-                                          f"'cost_to_go' (result {PIResult.describe(f['result'])!r})")
+                                          f"'cost_to_go' (result {PIResult[result]!r})")
     if params is not None:
         m.check(params, model)
     return m

@@ -18,13 +18,18 @@ from ._calibration import (
     StudyCalibration as StudyCalibration,
     events_target as events_target,
     lowest_fuel as lowest_fuel,
+    lowest_fuel_meeting_soc as lowest_fuel_meeting_soc,
     meets_soc_constraints as meets_soc_constraints,
     smallest_meeting_soc as smallest_meeting_soc,
     smallest_within_events as smallest_within_events,
 )
 
 # the rest on first use: the command line reads the grids at start-up, and needs no more of the study
-_LAZY = {"reproduce": ("_pipeline", "reproduce"), "sweep_panels": ("_figures", "sweep_panels"),
+_LAZY = {"reproduce": ("_pipeline", "reproduce"), "Study": ("_pipeline", "Study"),
+         "EcmsGrid": ("_pipeline", "EcmsGrid"), "ecms_grid": ("_pipeline", "ecms_grid"),
+         "matched_kp": ("_pipeline", "matched_kp"), "sdp_calibration": ("_pipeline", "sdp_calibration"),
+         "sdp_sweep_figures": ("_pipeline", "sdp_sweep_figures"),
+         "ecms_sweep_figures": ("_pipeline", "ecms_sweep_figures"), "sweep_panels": ("_figures", "sweep_panels"),
          "Table": ("_tables", "Table"), "strategy_row": ("_tables", "strategy_row"),
          "sweep_table": ("_tables", "sweep_table"),
          "write_tables": ("_tables", "write_tables"), "figures": ("_figures", None), "tables": ("_tables", None)}

@@ -42,6 +42,12 @@ def smallest_within_events(rows: list, key: str, limit: float = EVENT_LIMIT, fal
     return min(ok) if ok else fallback
 
 
+def lowest_fuel_meeting_soc(rows: list, key: str = "fuel_l_per_100km_corrected"):
+    """The row of lowest ``row[key]`` among those meeting :func:`meets_soc_constraints`; of all
+    the rows when none meets them (the first on a tie)."""
+    return min([r for r in rows if meets_soc_constraints(r)] or rows, key=lambda r: r[key])
+
+
 def lowest_fuel(values, fuel) -> float:
     """The value of ``values`` with the lowest ``fuel`` (the first on a tie)."""
     return values[int(np.argmin(fuel))]

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._io import write_json
+from ..solvers._policy_iteration import result_code
 from . import _figures as figures
 from . import _tables as tables
 from ._calibration import (
@@ -54,10 +55,13 @@ SOC_OFFSETS = (-0.05, 0.05)  # initial-SOC offsets of the SOC-corrected fuel's e
 BUCKET_STEPS = 1200
 
 
-class _Study:
-    """The study's inputs, its worker pool and the SDP maps solved so far (one run of :func:`reproduce`)."""
+class Study:
+    """The study's inputs, its worker pool and the SDP maps solved so far (one run of
+    :func:`reproduce`, or of a report calling its phases). ``cycles``: default random100;
+    ``grid``: the SDP grid, default that of the shipped strategy config; ``progress``: a
+    callable taking a line, or ``None``. :meth:`close` ends the worker pool."""
 
-    def __init__(self, progress):
+    def __init__(self, progress=print, *, cycles=None, grid=None):
         from ..model._config import load_strategy_config
         from ..cycles._cycles import load_random100
         from ..cycles._generate import reference_driver_model
@@ -67,12 +71,12 @@ class _Study:
         self.t_start = time.perf_counter()
         self.progress = progress
         self.params = load_vehicle()
-        self.cycles = load_random100()
+        self.cycles = load_random100() if cycles is None else list(cycles)
         self.model = reference_driver_model()
         self.spec = spec = load_strategy_config()
-        self.grid = sdp_grid(self.params, n_soc=spec.sdp.soc_points, speed_step=spec.sdp.speed_step,
-                             acceleration_step=spec.sdp.acceleration_step,
-                             acceleration_limit=spec.sdp.acceleration_limit)
+        self.grid = grid if grid is not None else sdp_grid(
+            self.params, n_soc=spec.sdp.soc_points, speed_step=spec.sdp.speed_step,
+            acceleration_step=spec.sdp.acceleration_step, acceleration_limit=spec.sdp.acceleration_limit)
         self.maps = {}
         # independent phases run in two threads, so that one compiles while the other computes (2 cores);
         # each phase's results are those of running it alone
@@ -84,6 +88,9 @@ class _Study:
     def log(self, msg):
         if self.progress is not None:
             self.progress(f"[{time.perf_counter() - self.t_start:6.0f} s] {msg}")
+
+    def close(self):
+        self.pool.shutdown()
 
     def submit(self, fn, *args):
         return self.pool.submit(fn, *args)
@@ -122,7 +129,7 @@ class _Study:
                               progress=lambda i, n: self.log(f"  {label}: map {i}/{n}"))
             self.maps.update(dict(zip(todo, ms)))
             self.log(f"  {label}: {len(todo)} maps in {time.perf_counter() - t:.0f} s, results "
-                     f"{sorted({int(m.result) for m in ms})} (0 = converged)")
+                     f"{sorted({result_code(m.result) for m in ms})} (0 = converged)")
         return [self.maps[p] for p in pairs]
 
     def sdp_runs(self, pairs, rules=None, label="sdp"):
@@ -131,7 +138,7 @@ class _Study:
 
         ms = self.solve(pairs, label)
         ctrls = [SDP(map=m) if rules is None else with_driveability(SDP(map=m), rules) for m in ms]
-        infos = [dict(alpha=a, beta=b, map_result=int(m.result), map_iterations=int(m.iterations))
+        infos = [dict(alpha=a, beta=b, map_result=result_code(m.result), map_iterations=int(m.iterations))
                  for (a, b), m in zip(pairs, ms)]
         return self.sweep(ctrls, infos, "sdp")
 
@@ -145,15 +152,21 @@ class _Study:
 
 
 @dataclasses.dataclass(frozen=True)
-class _EcmsGrid:
+class EcmsGrid:
+    """ECMS's calibration grid (3.2.2): ``s0``; ``table`` (k_p, psi) -> sweep row over
+    ECMS_KPS x ``psis``; ``kp`` the calibrated k_p (smallest meeting the SOC constraints at
+    psi = ECMS_PSI_CAL, then ECMS_KPS_FINE); ``fine``: the ECMS_KPS_FINE rows if they were
+    needed; ``matched_kp``: Fig. 3.14's rows."""
+
     s0: float
     psis: list  # the psi grid (BETAS and ECMS_PSI_CAL)
     table: dict  # (kp, psi) -> sweep row
     kp: float  # the calibrated k_p
     matched_kp: list  # Fig. 3.14's rows
+    fine: tuple = ()  # ECMS_KPS_FINE's rows at ECMS_PSI_CAL, when ECMS_KPS had no k_p meeting the constraints
 
 
-def _baselines(st: _Study) -> dict:
+def _baselines(st: Study) -> dict:
     from ._runs import build_strategy, run_strategy
 
     st.log("pure thermal and PMP ...")
@@ -164,28 +177,29 @@ def _baselines(st: _Study) -> dict:
     return out
 
 
-def _ecms_grid(st: _Study) -> _EcmsGrid:
-    """ECMS's calibration (3.2.2) as far as it needs nothing from SDP: s0, the k_p x psi grid, k_p."""
+def ecms_grid(st: Study, s0: float | None = None) -> EcmsGrid:
+    """ECMS's calibration (3.2.2) as far as it needs nothing from SDP: s0 (default: PMP's on the
+    reference cycles, cached), the k_p x psi grid, k_p, and Fig. 3.14's matched rows."""
     from .._derived import cached_ecms_factor
     from ._runs import calibrate_ecms
 
     st.log("ECMS: k_p x psi grid ...")
     params, cycles = st.params, st.cycles
-    s0 = cached_ecms_factor(params)[0]
+    s0 = cached_ecms_factor(params)[0] if s0 is None else s0
     psis = sorted(set(BETAS) | {ECMS_PSI_CAL})
     table = {(r["kp"], r["psi_kg_per_event"]): r for r in calibrate_ecms(params, cycles, ECMS_KPS, psis, s0=s0)}
-    kp = smallest_meeting_soc([table[(k, ECMS_PSI_CAL)] for k in ECMS_KPS], "kp", None)
+    kp, fine = smallest_meeting_soc([table[(k, ECMS_PSI_CAL)] for k in ECMS_KPS], "kp", None), ()
     if kp is None:
-        fine = calibrate_ecms(params, cycles, ECMS_KPS_FINE, (ECMS_PSI_CAL,), s0=s0)
+        fine = tuple(calibrate_ecms(params, cycles, ECMS_KPS_FINE, (ECMS_PSI_CAL,), s0=s0))
         kp = smallest_meeting_soc(fine, "kp", max(ECMS_KPS_FINE))
     st.log(f"ECMS: s0 = {s0:.4f}, k_p = {kp:g}; psi matched to 2 events/min for each k_p (Fig. 3.14) ...")
     if kp not in ECMS_KPS:
         for r in calibrate_ecms(params, cycles, (kp,), psis, s0=s0):
             table[(kp, r["psi_kg_per_event"])] = r
-    return _EcmsGrid(s0=s0, psis=psis, table=table, kp=kp, matched_kp=_matched_kp(st, s0))
+    return EcmsGrid(s0=s0, psis=psis, table=table, kp=kp, matched_kp=matched_kp(st, s0), fine=fine)
 
 
-def _matched_kp(st: _Study, s0) -> list:
+def matched_kp(st: Study, s0) -> list:
     """Fig. 3.14: for each k_p, psi matched per cycle to 2 events per minute."""
     from ..strategies._ecms import ECMS, match_psi
     from ._runs import run_strategy
@@ -200,8 +214,10 @@ def _matched_kp(st: _Study, s0) -> list:
     return rows
 
 
-def _sdp_calibration(st: _Study):
-    """SDP's calibration (3.2.1): the alpha sweep, then the beta sweep at the chosen alpha."""
+def sdp_calibration(st: Study):
+    """SDP's calibration (3.2.1): the alpha sweep, then the beta sweep at the chosen alpha.
+    Returns ``(alpha_rows, alpha, beta_rows, beta)`` (rows: :func:`hevjax.sweep` summaries with
+    ``alpha``, ``beta``, ``map_result``, ``map_iterations``)."""
     st.log("SDP: alpha sweep ...")
     alpha_rows = st.sdp_runs([(a, SDP_ALPHA_BETA) for a in SDP_ALPHAS], label="alpha sweep")
     alpha = smallest_meeting_soc(alpha_rows, "alpha", max(SDP_ALPHAS))
@@ -212,7 +228,7 @@ def _sdp_calibration(st: _Study):
     return alpha_rows, alpha, beta_rows, beta
 
 
-def _ecms_after_sdp(st: _Study, grid: _EcmsGrid, sdp_cal: dict):
+def _ecms_after_sdp(st: Study, grid: EcmsGrid, sdp_cal: dict):
     """psi matched to SDP's events per cycle (3.2.2), then the minimum dwell time (4.1.3-4.1.4):
     k_p re-checked against the SOC constraints, and the dwell sweeps."""
     from ..strategies._ecms import ECMS, match_psi
@@ -236,7 +252,7 @@ def _ecms_after_sdp(st: _Study, grid: _EcmsGrid, sdp_cal: dict):
     return m, ecms_cal, kp_dwell, by_dwell
 
 
-def _sdp_dwell(st: _Study, alpha) -> dict:
+def _sdp_dwell(st: Study, alpha) -> dict:
     """SDP's dwell sweeps: DWELL_BETAS without and with each minimum dwell time."""
     st.log("minimum dwell time: SDP ...")
     by_dwell = {0.0: st.sdp_runs([(alpha, b) for b in DWELL_BETAS], label="dwell betas")}
@@ -252,7 +268,7 @@ RULE_STEPS = (("4_3", "minimum dwell time of 20 s", dict(minimum_dwell=True)),
               ("4_6", "+ deceleration rule", dict(minimum_dwell=True, noise=True, high_speed=True, deceleration=True)))
 
 
-def _rule_jobs(st: _Study, cal: StudyCalibration) -> dict:
+def _rule_jobs(st: Study, cal: StudyCalibration) -> dict:
     """Tables 4.3-4.6: SDP and ECMS under the rules added one by one (two jobs per table)."""
     jobs = {}
     for key, _, switches in RULE_STEPS:
@@ -263,7 +279,7 @@ def _rule_jobs(st: _Study, cal: StudyCalibration) -> dict:
     return jobs
 
 
-def _trajectory_jobs(st: _Study, cal: StudyCalibration):
+def _trajectory_jobs(st: Study, cal: StudyCalibration):
     """The figures' simulations: four strategies on the longest cycle (Figs. 3.18, 3.20, 4.15), and
     SDP and ECMS on every cycle under the dwell rule with and without the noise rules (4.17-4.20)."""
     from ..strategies._control import Thermal
@@ -325,19 +341,35 @@ def _rule_tables(res, cal: StudyCalibration, rule_results: dict) -> dict:
     return out
 
 
-def _sweep_figures(fig_dir, cal: StudyCalibration, alpha_rows, beta_rows, grid: _EcmsGrid) -> None:
+SDP_FIGURES = ("fig_3_3.png", "fig_3_8.png", "fig_3_9.png")
+ECMS_FIGURES = ("fig_3_13.png", "fig_3_14.png", "fig_3_16.png")
+
+
+def sdp_sweep_figures(fig_dir, alpha_rows, beta_rows, alpha, names=SDP_FIGURES) -> None:
+    """Figs. 3.3, 3.8 and 3.9 from :func:`sdp_calibration`'s rows, as ``names`` under ``fig_dir``."""
     path = lambda name: os.path.join(fig_dir, name)  # noqa: E731
     figures.sweep_panels(alpha_rows, "alpha", "alpha, kg", f"SDP, beta = {SDP_ALPHA_BETA:g} (Fig. 3.3)",
-                         path("fig_3_3.png"))
-    figures.sweep_panels(beta_rows, "beta", "beta, kg per event", f"SDP, alpha = {cal.sdp_alpha:g} (Fig. 3.8)",
-                         path("fig_3_8.png"), logx=True)
-    figures.events_against_fuel(beta_rows, "SDP (Fig. 3.9)", path("fig_3_9.png"))
+                         path(names[0]))
+    figures.sweep_panels(beta_rows, "beta", "beta, kg per event", f"SDP, alpha = {alpha:g} (Fig. 3.8)",
+                         path(names[1]), logx=True)
+    figures.events_against_fuel(beta_rows, "SDP (Fig. 3.9)", path(names[2]))
+
+
+def ecms_sweep_figures(fig_dir, grid: EcmsGrid, names=ECMS_FIGURES) -> None:
+    """Figs. 3.13, 3.14 and 3.16 from :func:`ecms_grid`, as ``names`` under ``fig_dir``."""
+    path = lambda name: os.path.join(fig_dir, name)  # noqa: E731
     kp_rows = [dict(grid.table[(k, ECMS_PSI_CAL)], kp=k) for k in ECMS_KPS]
-    figures.sweep_panels(kp_rows, "kp", "k_p", f"ECMS, psi = {ECMS_PSI_CAL:g} (Fig. 3.13)", path("fig_3_13.png"))
-    figures.matched_kp(grid.matched_kp, path("fig_3_14.png"))
+    figures.sweep_panels(kp_rows, "kp", "k_p", f"ECMS, psi = {ECMS_PSI_CAL:g} (Fig. 3.13)", path(names[0]))
+    figures.matched_kp(grid.matched_kp, path(names[1]))
     psi_rows = [dict(grid.table[(1.0, q)], psi=q) for q in grid.psis]
-    figures.sweep_panels(psi_rows, "psi", "psi, kg per event", "ECMS, k_p = 1 (Fig. 3.16)", path("fig_3_16.png"),
+    figures.sweep_panels(psi_rows, "psi", "psi, kg per event", "ECMS, k_p = 1 (Fig. 3.16)", path(names[2]),
                          logx=True)
+
+
+def _sweep_figures(fig_dir, cal: StudyCalibration, alpha_rows, beta_rows, grid: EcmsGrid) -> None:
+    path = lambda name: os.path.join(fig_dir, name)  # noqa: E731
+    sdp_sweep_figures(fig_dir, alpha_rows, beta_rows, cal.sdp_alpha)
+    ecms_sweep_figures(fig_dir, grid)
     figures.dwell_distribution(dict(zip(BETAS, beta_rows)), "SDP", "4.3", path("fig_4_3.png"))
     figures.dwell_distribution({q: grid.table[(cal.ecms_kp, q)] for q in grid.psis}, "ECMS", "4.4",
                                path("fig_4_4.png"))
@@ -347,7 +379,7 @@ def _sweep_figures(fig_dir, cal: StudyCalibration, alpha_rows, beta_rows, grid: 
     figures.dwell_recalibration(cal.dwell_fuel, path("fig_4_14.png"))
 
 
-def _trajectory_figures(st: _Study, fig_dir, cycle_name, one_jobs, all_batch, noise_jobs) -> None:
+def _trajectory_figures(st: Study, fig_dir, cycle_name, one_jobs, all_batch, noise_jobs) -> None:
     trajs = {name: st.result(job) for name, job in one_jobs.items()}
     figures.operating_points(trajs, ("PMP", "SDP", "ECMS"), cycle_name, os.path.join(fig_dir, "fig_3_18.png"))
     figures.torque_traces(trajs, os.path.join(fig_dir, "fig_3_20.png"))
@@ -358,12 +390,12 @@ def _trajectory_figures(st: _Study, fig_dir, cycle_name, one_jobs, all_batch, no
                                        os.path.join(fig_dir, f"fig_4_{number}.png"))
 
 
-def _calibrate(st: _Study):
+def _calibrate(st: Study):
     """Chapter 3's calibrations and chapter 4's dwell sweeps, two jobs at a time; returns the
     :class:`StudyCalibration` and what the tables and figures read."""
     baseline_job = st.submit(_baselines, st)
-    ecms_job = st.submit(_ecms_grid, st)
-    alpha_rows, alpha, beta_rows, beta = _sdp_calibration(st)  # here, beside the two jobs above
+    ecms_job = st.submit(ecms_grid, st)
+    alpha_rows, alpha, beta_rows, beta = sdp_calibration(st)  # here, beside the two jobs above
     sdp_free, sdp_cal = beta_rows[BETAS.index(0.0)], beta_rows[BETAS.index(beta)]
     res, grid = st.result(baseline_job), st.result(ecms_job)
     st.release()
@@ -390,7 +422,7 @@ def reproduce(out_dir, *, progress=print) -> dict:
     under ``out_dir``: ``table_*.json|md``, ``calibration.json``, ``figures/*.png``)."""
     fig_dir = os.path.join(out_dir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
-    st = _Study(progress)
+    st = Study(progress)
     cal, f = _calibrate(st)
     st.log("tables 3.1, 3.2, 4.1, 4.2 ...")
     out = _chapter_3_tables(f["res"], f["sdp_free"], f["sdp_cal"], f["ecms_free"], f["ecms_cal"], f["beta_rows"],

@@ -25,6 +25,7 @@ from ..model._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_
 from ..model._powertrain import Status
 from .._results import GAIN_KEYS, StrategySummary
 from .._sharding import leading_size
+from ..solvers._policy_iteration import result_code
 from .._simulate import (
     fuel_l_per_100km,
     simulate_cycles,
@@ -88,12 +89,12 @@ def _sdp(params, cycles, strategy_config, progress, sdp_map=None):
     if sdp_map is not None:  # a map file given by the user: verified, never re-solved
         m = load_sdp_map(sdp_map, params)
         return SDP(map=m), False, dict(alpha=float(m.alpha), beta_kg_per_event=float(m.beta), map=str(sdp_map),
-                                       map_cached=False, map_iterations=int(m.iterations), map_result=int(m.result))
+                                       map_cached=False, map_iterations=int(m.iterations), map_result=result_code(m.result))
     report = None if progress is None else (
         lambda it, imp: progress(f"policy iteration {int(it)}, cost improvement {float(imp):.2e} kg"))
     m, path, was_cached = cached_sdp_map(params, spec, progress=report)
     return SDP(map=m), False, dict(alpha=spec.alpha, beta_kg_per_event=spec.beta, map=path, map_cached=was_cached,
-                                   map_iterations=int(m.iterations), map_result=int(m.result))
+                                   map_iterations=int(m.iterations), map_result=result_code(m.result))
 
 
 def _sdp_mlp(params, cycles, strategy_config, progress):
@@ -441,7 +442,7 @@ def calibrate_sdp(params, cycles: list, alphas, betas, *, spec=None, model=None,
                            n_torques=spec.torques,
                            progress=None if progress is None else (lambda i, n: progress("map", i, n)))
     controllers = stack_controllers([SDP(map=m) for m in maps])
-    infos = [dict(alpha=a, beta_kg_per_event=b, map_iterations=int(m.iterations), map_result=int(m.result),
+    infos = [dict(alpha=a, beta_kg_per_event=b, map_iterations=int(m.iterations), map_result=result_code(m.result),
                   map_solve_s=info["solve_s"] / len(maps)) for (a, b), m in zip(grid, maps)]
     return sweep(params, cycles, controllers, infos, name="sdp", soc_offsets=soc_offsets, bucket_steps=bucket_steps,
                  progress=None if progress is None else (lambda r, n: progress("simulation", r, n)), devices=devices)
