@@ -20,7 +20,8 @@ from .strategies._calibrate import (
     relaxed_step,
 )
 from ._artefact import ArtefactError, CacheWarning
-from ._results import DPSolution, PMPSolution, PsiMatch, Result, SDPSolveInfo, StrategySummary
+from ._results import (DPSolution, PMPSolution, PolicyAgreement, PolicyFit, PolicySizes, PsiMatch, Result,
+                       SDPSolveInfo, StrategySummary)
 from ._cache import (
     cache_dir,
     cache_info,

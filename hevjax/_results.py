@@ -209,3 +209,61 @@ class StrategySummary(Result):
         fields = {k: v for k, v in values.items() if k in _UNSET_WHEN_NONE}
         notes = {k: v for k, v in values.items() if k not in _UNSET_WHEN_NONE}
         return dataclasses.replace(self, **fields, notes={**self.notes, **notes} if notes else self.notes)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PolicyAgreement(Result):
+    """:func:`hevjax.grid_agreement`: an MLP policy against its SDP map on the grid states with an
+    admissible control. ``states``; ``on_agreement`` (share with the map's engine state);
+    ``torque_mae_nm`` / ``torque_rmse_nm`` (N m, where both run the engine); the ``*_weighted``
+    figures (by visit weights) only when weights were given (absent from the keys otherwise)."""
+
+    states: int
+    on_agreement: float
+    torque_mae_nm: float
+    torque_rmse_nm: float
+    on_agreement_weighted: float | None = None
+    torque_mae_nm_weighted: float | None = None
+
+    def keys(self) -> tuple[str, ...]:
+        return tuple(k for k in super().keys() if not (k.endswith("_weighted") and getattr(self, k) is None))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PolicyFit(Result):
+    """How :func:`hevjax.fit_sdp_policy` went: ``train_s`` (s), ``steps``, ``batch``;
+    ``loss_initial`` / ``loss_final`` (minibatch losses, mean of the first and last 100 steps),
+    ``loss_grid_initial`` / ``loss_grid_final`` (sampling-weighted loss over all grid states);
+    ``finite`` (every loss finite); ``agreement`` (:class:`PolicyAgreement`)."""
+
+    train_s: float
+    steps: int
+    batch: int
+    loss_initial: float
+    loss_final: float
+    loss_grid_initial: float
+    loss_grid_final: float
+    finite: bool
+    agreement: PolicyAgreement
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PolicySizes(Result):
+    """:func:`hevjax.size_report`: bytes of an MLP policy and of its map. ``policy_parameters``
+    (numbers stored), ``policy_dtype``, ``policy_bytes``, ``hidden``; ``map_states``,
+    ``map_bytes`` (``engine_on`` + ``engine_torque`` as stored, and each apart), ``map_dtypes``,
+    ``map_one_byte_bytes`` (one byte per state); ``share_of_map`` and ``share_of_one_byte_map``:
+    the policy's bytes over each."""
+
+    policy_parameters: int
+    policy_dtype: str
+    policy_bytes: int
+    hidden: list
+    map_states: int
+    map_bytes: int
+    map_engine_on_bytes: int
+    map_engine_torque_bytes: int
+    map_dtypes: str
+    map_one_byte_bytes: int
+    share_of_map: float
+    share_of_one_byte_map: float

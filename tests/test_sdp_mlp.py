@@ -41,6 +41,11 @@ def test_fit_reduces_the_loss_and_agrees_with_the_map(params, small_map, fitted)
     assert a["on_agreement"] >= 0.9, a
     assert a["torque_mae_nm"] < 0.1 * float(params.engine.max_torque), a
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(policy.net) if eqx.is_array(leaf))
+    # typed results, one JSON form; the visit-weighted figures absent without weights
+    assert isinstance(info, hevjax.PolicyFit) and isinstance(a, hevjax.PolicyAgreement)
+    assert "on_agreement_weighted" not in a and "on_agreement_weighted" not in info.to_json()["agreement"]
+    sizes = mlp.size_report(policy, small_map)
+    assert isinstance(sizes, hevjax.PolicySizes) and sizes.to_json()["policy_bytes"] == mlp.policy_nbytes(policy)
 
 
 def test_fit_is_deterministic_given_the_seed(params, small_map):
@@ -97,7 +102,7 @@ def test_save_load_round_trip_gives_identical_simulation(params, small_map, fitt
     mlp.save_sdp_policy(policy, path, info)
     back = mlp.load_sdp_policy(path, params, hevjax.reference_driver_model(), small_map)
     assert back.net.layers[0].weight.dtype == jnp.dtype(dtype)
-    assert mlp.read_policy_info(path)["agreement"] == info["agreement"]
+    assert mlp.read_policy_info(path)["agreement"] == info.to_json()["agreement"]  # the saved info is the fit's JSON
     cycles = hevjax.load_cycles("nedc")
     a = hevjax.to_numpy(hevjax.simulate_cycles(params, mlp.SDPMLP(policy=policy), cycles))
     b = hevjax.to_numpy(hevjax.simulate_cycles(params, mlp.SDPMLP(policy=back), cycles))

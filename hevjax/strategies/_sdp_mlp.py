@@ -56,6 +56,8 @@ from .._artefact import (
     within,
     write_cached,
 )
+from .._io import strict_json
+from .._results import PolicyAgreement, PolicyFit, PolicySizes
 from ._control import AbstractController, enforce
 from ..model._powertrain import Control, engine_max_torque, engine_speed, grid_demand, wheel_demand
 from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint
@@ -318,7 +320,7 @@ def _targets(params, sdp_map: SDPMap, torque_mode: str):
     return on, torque.ravel()
 
 
-def grid_agreement(policy: SDPPolicy, params, sdp_map: SDPMap, weights=None) -> dict:
+def grid_agreement(policy: SDPPolicy, params, sdp_map: SDPMap, weights=None) -> PolicyAgreement:
     """The network against the map on its grid states with an admissible control:
     ``on_agreement`` (share of states with the map's engine state), ``on_agreement_weighted``
     (weighted by ``weights``, e.g. :func:`visit_weights`; absent without), and where both run the
@@ -337,14 +339,15 @@ def grid_agreement(policy: SDPPolicy, params, sdp_map: SDPMap, weights=None) -> 
     agree = on_net == on_map
     both = ok & on_net & on_map
     err = np.clip(out, 0, None)[both] - t_map[both]
-    res = dict(states=int(ok.sum()), on_agreement=float(agree[ok].mean()),
-               torque_mae_nm=float(np.abs(err).mean()), torque_rmse_nm=float(np.sqrt((err ** 2).mean())))
+    weighted = {}
     if weights is not None:
         w = np.asarray(weights, np.float64).ravel() * ok
-        res["on_agreement_weighted"] = float((w * agree).sum() / w.sum())
         wb = w[both]
-        res["torque_mae_nm_weighted"] = float((wb * np.abs(err)).sum() / max(wb.sum(), 1e-300))
-    return res
+        weighted = dict(on_agreement_weighted=float((w * agree).sum() / w.sum()),
+                        torque_mae_nm_weighted=float((wb * np.abs(err)).sum() / max(wb.sum(), 1e-300)))
+    return PolicyAgreement(states=int(ok.sum()), on_agreement=float(agree[ok].mean()),
+                           torque_mae_nm=float(np.abs(err).mean()), torque_rmse_nm=float(np.sqrt((err ** 2).mean())),
+                           **weighted)
 
 
 def _train(net, data, probs, cdf, *, steps, batch, learning_rate, torque_weight, key):
@@ -389,17 +392,17 @@ def _train(net, data, probs, cdf, *, steps, batch, learning_rate, torque_weight,
 def fit_sdp_policy(sdp_map: SDPMap, params, *, hidden=(64, 64, 64), steps: int = 12000, batch: int = 4096,
                    learning_rate: float = 3e-3, torque_weight: float = 10.0, weights=None, uniform_share: float = 0.05,
                    fallback_weight: float = 0.0, activation: str = "tanh", torque_mode: str = "newton_metre",
-                   dtype: str = "float32", seed: int = 0, progress=None) -> tuple[SDPPolicy, dict]:
+                   dtype: str = "float32", seed: int = 0, progress=None) -> tuple[SDPPolicy, PolicyFit]:
     """Fit a :class:`PolicyNet` to ``sdp_map`` (see the module docstring); float32 training.
     The defaults are those of :class:`PolicyTraining`.
 
     ``weights``: per grid state ``(nx, nv, na, 2)`` (e.g. :func:`visit_weights`; ``None``:
     uniform); ``progress(step, loss)`` is called 10 times. Deterministic given ``seed``.
     Returns ``(policy, info)``: the policy with its weights rounded to ``dtype`` (what is
-    stored and run), and ``info`` with ``train_s``, ``loss_initial``, ``loss_final`` (minibatch
-    losses, averaged over the first and last 100 steps), ``loss_grid_initial`` /
-    ``loss_grid_final`` (the sampling-weighted loss over all grid states) and the
-    :func:`grid_agreement`.
+    stored and run), and a :class:`~hevjax.PolicyFit`: ``train_s``, ``loss_initial``,
+    ``loss_final`` (minibatch losses, averaged over the first and last 100 steps),
+    ``loss_grid_initial`` / ``loss_grid_final`` (the sampling-weighted loss over all grid states)
+    and the :func:`grid_agreement`.
     """
     sdp_map.check(params)
     if dtype not in _DTYPES:
@@ -436,10 +439,10 @@ def fit_sdp_policy(sdp_map: SDPMap, params, *, hidden=(64, 64, 64), steps: int =
                        model_fingerprint=sdp_map.model_fingerprint, map_fingerprint=map_fingerprint(sdp_map))
     train_s = time.perf_counter() - t0
     k = min(100, steps)
-    info = dict(train_s=train_s, steps=steps, batch=batch, loss_initial=float(losses[:k].mean()),
-                loss_final=float(losses[-k:].mean()), loss_grid_initial=loss_grid_initial,
-                loss_grid_final=grid_loss(_cast(net, jnp.float32)), finite=bool(np.all(np.isfinite(losses))),
-                agreement=grid_agreement(policy, params, sdp_map, weights))
+    info = PolicyFit(train_s=train_s, steps=steps, batch=batch, loss_initial=float(losses[:k].mean()),
+                     loss_final=float(losses[-k:].mean()), loss_grid_initial=loss_grid_initial,
+                     loss_grid_final=grid_loss(_cast(net, jnp.float32)), finite=bool(np.all(np.isfinite(losses))),
+                     agreement=grid_agreement(policy, params, sdp_map, weights))
     return policy, info
 
 
@@ -466,7 +469,7 @@ def map_nbytes(sdp_map: SDPMap) -> int:
     return int(np.asarray(sdp_map.engine_on).nbytes + np.asarray(sdp_map.engine_torque).nbytes)
 
 
-def size_report(policy: SDPPolicy, sdp_map: SDPMap) -> dict:
+def size_report(policy: SDPPolicy, sdp_map: SDPMap) -> PolicySizes:
     """Bytes of the policy and of the map, and the policy's share of each encoding of the map:
     the on-line arrays as stored, and a minimal 1-byte-per-state encoding (the index of the
     chosen candidate of :func:`hevjax.engine_candidates`, ``n_torques + 2 <= 256`` values;
@@ -474,26 +477,26 @@ def size_report(policy: SDPPolicy, sdp_map: SDPMap) -> dict:
     states = int(np.prod(sdp_map.grid.shape))
     nb, mb = policy_nbytes(policy), map_nbytes(sdp_map)
     dtypes = sorted({str(leaf.dtype) for leaf in jax.tree_util.tree_leaves(policy.net) if eqx.is_array(leaf)})
-    return dict(policy_parameters=policy_parameters(policy), policy_dtype=",".join(dtypes), policy_bytes=nb,
-                hidden=list(policy.net.hidden), map_states=states,
-                map_bytes=mb, map_engine_on_bytes=int(np.asarray(sdp_map.engine_on).nbytes),
-                map_engine_torque_bytes=int(np.asarray(sdp_map.engine_torque).nbytes),
-                map_dtypes=f"{np.asarray(sdp_map.engine_on).dtype},{np.asarray(sdp_map.engine_torque).dtype}",
-                map_one_byte_bytes=states, share_of_map=nb / mb, share_of_one_byte_map=nb / states)
+    return PolicySizes(policy_parameters=policy_parameters(policy), policy_dtype=",".join(dtypes), policy_bytes=nb,
+                       hidden=list(policy.net.hidden), map_states=states,
+                       map_bytes=mb, map_engine_on_bytes=int(np.asarray(sdp_map.engine_on).nbytes),
+                       map_engine_torque_bytes=int(np.asarray(sdp_map.engine_torque).nbytes),
+                       map_dtypes=f"{np.asarray(sdp_map.engine_on).dtype},{np.asarray(sdp_map.engine_torque).dtype}",
+                       map_one_byte_bytes=states, share_of_map=nb / mb, share_of_one_byte_map=nb / states)
 
 
 # ---------------------------------------------------------------------------------------------
 # the artefact and the cache
 
 
-def save_sdp_policy(policy: SDPPolicy, path: "str | os.PathLike", info: dict | None = None) -> None:
+def save_sdp_policy(policy: SDPPolicy, path: "str | os.PathLike", info: "dict | PolicyFit | None" = None) -> None:
     """Write the policy (atomically, with a checksum: :func:`hevjax._artefact.save_tree`): the
     weights at their dtype, and as metadata the number of layers, the activation, the torque
     mode, ``n_torques``, the fingerprints and ``info`` (a JSON object)."""
     net = policy.net
     save_tree(path, POLICY_FORMAT, policy, dict(static_fields(policy), n_layers=len(net.layers),
                                                 activation=net.activation, torque_mode=net.torque_mode,
-                                                info=json.loads(json.dumps(info or {}))))
+                                                info=json.loads(json.dumps(strict_json(info or {})))))
 
 
 def _json_object(a) -> str | None:
@@ -596,6 +599,6 @@ def cached_sdp_policy(params, spec=None, training: PolicyTraining | None = None,
     fields = {k: v for k, v in dataclasses.asdict(training).items() if k not in ("visit_cycles", "visit_seed")}
     policy, info = fit_sdp_policy(m, params, weights=weights, progress=lambda s, loss: say(
         f"  step {s}: loss {loss:.4f}"), **fields)
-    info = dict(info, training=dataclasses.asdict(training), sizes=size_report(policy, m))
+    info = dict(info.to_json(), training=dataclasses.asdict(training), sizes=size_report(policy, m).to_json())
     write_cached(path, "SDP policy", lambda p: save_sdp_policy(policy, p, info), "the policy")
     return policy, path, False
