@@ -101,18 +101,28 @@ class MinimumDwell(_Rule):
         return (self.inner.init(params), jnp.asarray(jnp.inf, params.soc_target.dtype),
                 _counts(self.COUNTERS, [0] * len(self.COUNTERS)))
 
-    def step_constrained(self, params, state, controller_state, demand, constraint):
-        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
-        inner_state, since, counts = controller_state
+    def constraint(self, params, state, since, demand, motor_alone_fails):
+        """The rule's own constraint at ``state`` after ``since`` seconds in its engine state:
+        the engine forced off at a steep deceleration, else held in its state while
+        ``since < min_dwell`` unless an override fires (SOC near a bound, standstill, or
+        ``motor_alone_fails``: the engine-off control reports a Status bit). Returns the
+        :class:`EngineConstraint` and the flags ``(within, steep, soc, standstill, hold)``;
+        also the transition model of :func:`hevjax.dp_solve_cycles_dwell`."""
         within = since < self.min_dwell
         steep = demand.acceleration <= -self.steep_deceleration
         soc = _soc_near_bound(params, state, self.soc_margin)
         standstill = demand.speed <= 0
-        motor = _motor_alone_fails(params, state, demand)
-        hold = within & ~(soc | standstill | motor) & ~steep
+        hold = within & ~(soc | standstill | motor_alone_fails) & ~steep
         current = jnp.where(state.engine_on, ON, OFF)
         own = EngineConstraint(force=jnp.where(steep, OFF, jnp.where(hold, current, FREE)).astype(jnp.int32),
                                torque_cap=jnp.asarray(jnp.inf, params.soc_target.dtype))
+        return own, (within, steep, soc, standstill, hold)
+
+    def step_constrained(self, params, state, controller_state, demand, constraint):
+        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
+        inner_state, since, counts = controller_state
+        motor = _motor_alone_fails(params, state, demand)
+        own, (within, steep, soc, standstill, hold) = self.constraint(params, state, since, demand, motor)
         control, inner_state = self.inner.step_constrained(params, state, inner_state, demand, constraint.combine(own))
         event = control.engine_on != state.engine_on
         short = event & within

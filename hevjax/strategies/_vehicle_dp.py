@@ -125,6 +125,21 @@ def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 
     ``refine_infeasible``: cycles with no feasible path on the grid are solved once
     more on a grid twice as fine; ``soc_points`` says which grid each cycle was solved
     on, and cycles still without a feasible path stay ``feasible=False``."""
+
+    def fill(out, which, n, tolerance, method):
+        _dp_into(out, params, cycles, which, n, n_torques, tolerance, event_cost, bucket_steps, chunk, method,
+                 memory_mb, progress)
+
+    return solve_on_soc_grids(params, cycles, fill, n_soc=n_soc, soc_tolerance=soc_tolerance, boundary=boundary,
+                              refine_infeasible=refine_infeasible)
+
+
+def solve_on_soc_grids(params, cycles: list, fill, *, n_soc: int, soc_tolerance, boundary,
+                       refine_infeasible: bool) -> DPSolution:
+    """What the vehicle DPs share: the checks, the default ``soc_tolerance`` (one cell for the
+    level set, 0.005 for the strict boundary), and the second solve on a grid twice as fine of
+    the cycles without a feasible path. ``fill(out, which, n_soc, soc_tolerance, boundary)``
+    solves the cycles ``which`` into ``out`` (see :func:`solve_in_chunks`)."""
     from ..cycles._cycles import check_time_step
 
     check_time_step(cycles, params)
@@ -137,13 +152,11 @@ def dp_solve_cycles(params, cycles: list, *, n_soc: int = 401, n_torques: int = 
     n = len(cycles)
     out = dict(choice=[None] * n, fuel=np.zeros(n), feasible=np.zeros(n, bool), soc_final=np.zeros(n),
                soc_points=np.full(n, n_soc))
-    _dp_into(out, params, cycles, np.arange(n), n_soc, n_torques, soc_tolerance, event_cost, bucket_steps, chunk,
-             boundary, memory_mb, progress)
+    fill(out, np.arange(n), n_soc, soc_tolerance, boundary)
     retry = np.flatnonzero(~out["feasible"])
     if refine_infeasible and retry.size:
         fine = 2 * n_soc - 1
-        _dp_into(out, params, cycles, retry, fine, n_torques, soc_tolerance, event_cost, bucket_steps, chunk,
-                 boundary, memory_mb, progress)
+        fill(out, retry, fine, soc_tolerance, boundary)
         out["soc_points"][retry] = fine
     return DPSolution(**out)
 
@@ -160,6 +173,19 @@ def _dp_into(out, params, cycles, which, n_soc, n_torques, soc_tolerance, event_
                  f"the DP of {min(chunk, len(which))} cycle(s) of up to {longest} steps on {states} states with "
                  f"{candidate_count(n_torques)} controls", "use fewer SOC points or torques, or a smaller chunk")
     soc_grid = UniformGrid(b.soc_min, b.soc_max, n_soc)
+
+    def solve(speed, slope, n_steps, memory_per_cycle):
+        return _dp_batch(params, speed, slope, n_steps, soc_grid, n_torques, jnp.asarray(soc_tolerance),
+                         None if event_cost is None else jnp.asarray(event_cost), boundary, memory_per_cycle)
+
+    solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, progress)
+
+
+def solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, progress=None) -> None:
+    """Fill ``out`` (``choice``, ``fuel``, ``feasible``, ``soc_final``) for the cycles ``which``:
+    by length bucket, in chunks of ``chunk`` cycles padded to their longest rounded up to half a
+    bucket. ``solve(speed, slope, n_steps, memory_mb_per_cycle)`` solves one chunk and returns
+    the controls ``(chunk, N)``, the costs, the feasibility and the final SOCs."""
     subset = [cycles[i] for i in which]
     for idx_local, batch in length_buckets(subset, bucket_steps):
         idx = which[idx_local]
@@ -170,10 +196,8 @@ def _dp_into(out, params, cycles, which, n_soc, n_torques, soc_tolerance, event_
             length = min(batch.speed.shape[1] - 1, -(-int(np.max(batch.n_steps[sel])) // half) * half)
             n_in = len(idx[sel])
             # per cycle: blocks of steps of at most 16 MB (larger blocks are slower: cache)
-            us, cost, ok, xf = _dp_batch(params, batch.speed[sel, : length + 1], batch.slope[sel, : length + 1],
-                                         batch.n_steps[sel], soc_grid, n_torques, jnp.asarray(soc_tolerance),
-                                         None if event_cost is None else jnp.asarray(event_cost), boundary,
-                                         min(16.0, memory_mb / n_in))
+            us, cost, ok, xf = solve(batch.speed[sel, : length + 1], batch.slope[sel, : length + 1],
+                                     batch.n_steps[sel], min(16.0, memory_mb / n_in))
             for j, i in enumerate(idx[sel]):
                 out["choice"][i] = np.asarray(us[j])[: cycles[i].n_steps]
                 out["fuel"][i] = float(cost[j])
@@ -181,5 +205,3 @@ def _dp_into(out, params, cycles, which, n_soc, n_torques, soc_tolerance, event_
                 out["soc_final"][i] = float(xf[j])
             if progress is not None:
                 progress(int(idx[sel][-1]))
-
-

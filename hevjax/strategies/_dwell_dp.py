@@ -1,0 +1,163 @@
+"""DP under the minimum dwell time: the optimum that an on-line strategy wrapped in
+:class:`hevjax.MinimumDwell` can reach at best (issue 19; docs/driveability.md).
+
+The state adds the engine state and the time spent in it to the SOC: a mode axis of ``2 D``
+nodes, ``D = ceil(min_dwell / time_step)``; mode ``e D + t - 1`` is engine state ``e`` held for
+``t`` steps (``t = D``: ``min_dwell`` or more, free; the start is engine off and free). The
+transition is the rule's own (:meth:`MinimumDwell.constraint`): within the dwell the engine
+keeps its state unless an override fires (SOC within ``soc_margin`` of a bound, standstill, the
+motor alone unable to meet the demand); a steep deceleration forces it off. The mode's next
+value is always a node, so its interpolation is exact. Built on the generic solver
+(:func:`hevjax.dp.dp_solve`, level-set boundary): the step is :func:`hevjax.drive_stage` per
+control and :func:`hevjax.battery_stage` per node, as in the unconstrained vehicle DP. The
+controls are replayed through the rule (``with_driveability(Replay(choice), rules)``), so
+the rule, not the DP, has the last word; where the rule would give way (no admissible control
+within its constraint), the DP has no control: it never counts on the rule giving way.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._programs import cached_program
+from .._results import DPSolution
+from ..model._powertrain import Control, PowertrainState, battery_stage, candidate_count, drive_stage, engine_candidates
+from ..solvers._dp import SplitModel, UniformGrid, dp_solve
+from ._control import Thermal, admissible, demand_impossible
+from ._driveability import MinimumDwell
+from ._vehicle_dp import dp_controls, solve_in_chunks, solve_on_soc_grids
+
+
+def hold_steps(min_dwell_s: float, time_step: float) -> int:
+    """``D``: the steps after an engine event within which the engine state is held (>= 1)."""
+    return max(1, math.ceil(float(min_dwell_s) / float(time_step) - 1e-9))
+
+
+def dwell_rule(spec=None) -> MinimumDwell:
+    """The :class:`MinimumDwell` of a :class:`~hevjax._config.DriveabilitySpec` (default: the
+    shipped strategy config's; its dwell time whether or not the switch is on)."""
+    if spec is None:
+        from ..model._config import load_strategy_config
+
+        spec = load_strategy_config().driveability
+    f = lambda x: jnp.asarray(x, float)  # noqa: E731
+    return MinimumDwell(inner=Thermal(), min_dwell=f(spec.minimum_dwell_s), soc_margin=f(spec.soc_margin),
+                        steep_deceleration=f(spec.steep_deceleration))
+
+
+def dwell_dp_model(params, rule: MinimumDwell, n_torques: int, n_hold: int) -> SplitModel:
+    """The generic DP's model of the vehicle under ``rule``: state ``(SOC, mode)`` (module
+    docstring), control the candidate index of :func:`hevjax.engine_candidates`, stage cost the
+    fuel (kg). Infeasible: an inadmissible candidate, or one the rule does not allow."""
+
+    def control_part(u, demand):
+        controls = engine_candidates(params, demand, n_torques)
+        pick = lambda i: Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])  # noqa: E731
+        # the engine-off candidate too: whether the motor alone fails is an override of the rule
+        return drive_stage(params, pick(u[0]), demand), drive_stage(params, pick(0), demand), \
+            demand_impossible(params, demand, n_torques)
+
+    def state_part(x, u, m, demand):
+        point, off, impossible = m
+        soc, mode = x[0], jnp.round(x[1]).astype(jnp.int32)
+        engine_on = mode >= n_hold
+        held = mode - n_hold * engine_on + 1  # steps in the present engine state, capped at n_hold
+        state = PowertrainState(soc=soc, engine_on=engine_on)
+        motor_alone_fails = battery_stage(params, soc, off).status != 0
+        own, _ = rule.constraint(params, state, held * params.time_step, demand, motor_alone_fails)
+        r = battery_stage(params, soc, point)
+        ok = admissible(r.status, u[0] == n_torques, impossible) & own.allows(point.engine_on, point.engine_torque)
+        event = point.engine_on != engine_on
+        held_next = jnp.where(event, 1, jnp.minimum(held + 1, n_hold))
+        mode_next = n_hold * point.engine_on + held_next - 1
+        return jnp.stack([r.soc, mode_next.astype(x.dtype)]), r.fuel, ok
+
+    return SplitModel(control_part, state_part)
+
+
+@cached_program
+def _dwell_dp_batch(params, rule, speed, slope, n_steps, soc_grid, n_torques, n_hold, soc_tolerance, boundary,
+                    memory_mb):
+    from ..model._powertrain import cycle_demand
+
+    model = dwell_dp_model(params, rule, n_torques, n_hold)
+    eps = 1e-9  # grid nodes on the edge of the window belong to it
+    dtype = params.soc_initial.dtype
+    grids = (soc_grid, UniformGrid(jnp.zeros((), dtype), jnp.asarray(2 * n_hold - 1, dtype), 2 * n_hold))
+    low = jnp.stack([params.soc_target - soc_tolerance - eps, jnp.asarray(-jnp.inf, dtype)])
+    high = jnp.stack([params.soc_target + soc_tolerance + eps, jnp.asarray(jnp.inf, dtype)])
+    x0 = jnp.stack([params.soc_initial, jnp.asarray(n_hold - 1, dtype)])  # engine off, free to start
+
+    def one(v, th, n):
+        demand = cycle_demand(params, v, th)
+        mask = jnp.arange(v.shape[0] - 1) < n
+        sol = dp_solve(model, grids, dp_controls(n_torques), demand, (low, high), x0, mask=mask, boundary=boundary,
+                       memory_mb=memory_mb)
+        return sol.controls, sol.total_cost, sol.feasible, sol.states[-1, 0]
+
+    return jax.vmap(one)(speed, slope, n_steps)
+
+
+def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 101, n_torques: int = 41,
+                          soc_tolerance: float | None = None, bucket_steps: int = 1200, chunk: int = 4,
+                          refine_infeasible: bool = True, boundary="level_set", memory_mb: float = 2048.0,
+                          progress=None) -> DPSolution:
+    """The fuel-optimal control of each cycle under the minimum dwell time of ``rules`` (a
+    :class:`~hevjax._config.DriveabilitySpec`, default the shipped config's: 20 s, its
+    overrides), a :class:`hevjax.DPSolution` as :func:`hevjax.dp_solve_cycles` gives (fuel in kg).
+
+    ``n_soc`` SOC nodes over the window (coarser than the unconstrained DP's default: the state
+    has ``2 D`` times as many nodes; docs/driveability.md shows the fuel against ``n_soc``);
+    the final SOC within ``soc_target +- soc_tolerance`` (default one cell). Replay the
+    controls with ``with_driveability(Replay(choice), rules)``."""
+    from .._limits import check_memory, dp_memory_bytes
+
+    rule = dwell_rule(rules)
+    n_hold = hold_steps(rule.min_dwell, params.time_step)
+
+    def fill(out, which, n, tolerance, method):
+        longest = max(cycles[i].n_steps for i in which)
+        states = n * 2 * n_hold
+        check_memory(dp_memory_bytes(min(chunk, len(which)), longest, states, candidate_count(n_torques))
+                     + memory_mb * 2**20,
+                     f"the dwell-time DP of {min(chunk, len(which))} cycle(s) of up to {longest} steps on {states} "
+                     f"states with {candidate_count(n_torques)} controls",
+                     "use fewer SOC points or torques, or a smaller chunk")
+        b = params.battery
+        soc_grid = UniformGrid(b.soc_min, b.soc_max, n)
+
+        def solve(speed, slope, n_steps, memory_per_cycle):
+            return _dwell_dp_batch(params, rule, speed, slope, n_steps, soc_grid, n_torques, n_hold,
+                                   jnp.asarray(tolerance), method, memory_per_cycle)
+
+        solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, progress)
+
+    return solve_on_soc_grids(params, cycles, fill, n_soc=n_soc, soc_tolerance=soc_tolerance, boundary=boundary,
+                              refine_infeasible=refine_infeasible)
+
+
+def choices_array(solution: DPSolution) -> np.ndarray:
+    """The per-cycle control sequences of a vehicle DP padded into one ``(n_cycles, longest)``
+    int32 array (for :class:`hevjax.Replay`)."""
+    longest = max(ch.size for ch in solution.choice)
+    out = np.zeros((len(solution.choice), longest), np.int32)
+    for i, ch in enumerate(solution.choice):
+        out[i, : ch.size] = ch
+    return out
+
+
+def replay_under_rules(solution: DPSolution, rules, n_torques: int = 41):
+    """The per-cycle controller that replays ``solution`` through the rules switched on in
+    ``rules`` (``with_driveability(Replay(choice), rules)``, every leaf with a leading cycle
+    axis: for ``simulate_cycles(..., per_cycle=True)``)."""
+    from ._driveability import with_driveability
+    from ._vehicle_dp import Replay
+
+    choice = jnp.asarray(choices_array(solution))
+    n = choice.shape[0]
+    ctrl = with_driveability(Replay(choice=choice, n_torques=n_torques), rules)
+    return jax.tree_util.tree_map(lambda x: x if x is choice else jnp.broadcast_to(x, (n,) + jnp.shape(x)), ctrl)

@@ -1,0 +1,79 @@
+"""The DP under the minimum dwell time (issue 19): brute force on a tiny problem, its replay
+through the rule, and the unconstrained DP as its limit."""
+
+import dataclasses
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hevjax
+
+N_TORQUES = 2  # candidates: off, on at 0 N m, on at full torque, on at the demand's torque
+
+
+def _rules(min_dwell_s, steep=3.0):
+    base = hevjax.load_strategy_config().driveability
+    return dataclasses.replace(base, minimum_dwell=True, minimum_dwell_s=min_dwell_s, steep_deceleration=steep,
+                               noise=False, high_speed=False, deceleration=False)
+
+
+@pytest.fixture(scope="module")
+def pull_away():
+    v = np.array([0.0, 2.0, 4.0, 7.0, 10.0, 10.0, 9.5, 9.5])  # m/s: the motor alone fails at 3 m/s^2
+    return hevjax.Cycle("pull_away", v, np.zeros_like(v))
+
+
+def test_dwell_dp_equals_brute_force_over_every_control_sequence(params, pull_away):
+    """Every candidate sequence replayed through MinimumDwell (3 s): the rule makes each one
+    legal, so the cheapest admissible replay is the constrained optimum; the DP finds it (final
+    SOC free)."""
+    rules = _rules(3.0)
+    sol = hevjax.dp_solve_cycles_dwell(params, [pull_away], rules, n_soc=201, n_torques=N_TORQUES, soc_tolerance=0.2)
+    assert bool(sol.feasible[0])
+    n = hevjax.candidate_count(N_TORQUES)
+    seqs = np.array(list(itertools.product(range(n), repeat=pull_away.n_steps)), np.int32)
+    ctrl = hevjax.with_driveability(hevjax.Replay(choice=jnp.asarray(seqs), n_torques=N_TORQUES), rules)
+    ctrl = type(ctrl)(**{**{f.name: getattr(ctrl, f.name) for f in dataclasses.fields(ctrl)},
+                         **{k: jnp.full(len(seqs), getattr(ctrl, k)) for k in ("min_dwell", "soc_margin",
+                                                                              "steep_deceleration")}})
+    s = hevjax.simulate_cycles(params, ctrl, [pull_away] * len(seqs), per_cycle=True)
+    admissible = np.asarray(s.infeasible_steps) == 0  # every applied control without a Status bit
+    best = float(np.min(np.asarray(s.fuel)[admissible]))
+    assert float(sol.fuel[0]) == pytest.approx(best, rel=1e-6)
+    # and the rule binds here: without it the optimum is cheaper
+    free = hevjax.simulate_cycles(params, hevjax.Replay(choice=jnp.asarray(seqs), n_torques=N_TORQUES),
+                                  [pull_away] * len(seqs), per_cycle=True)
+    assert float(np.min(np.asarray(free.fuel)[np.asarray(free.infeasible_steps) == 0])) < best - 1e-7
+
+
+@pytest.fixture(scope="module")
+def nedc_part():
+    c = hevjax.load_cycle("nedc")
+    return hevjax.Cycle("nedc_300", c.speed[:301], c.slope[:301])
+
+
+def test_replay_through_the_rule_is_the_dp_path_and_every_short_dwell_has_an_override(params, nedc_part):
+    rules = _rules(20.0)
+    sol = hevjax.dp_solve_cycles_dwell(params, [nedc_part], rules, n_soc=21, n_torques=5)
+    assert bool(sol.feasible[0])
+    s = hevjax.simulate_cycles(params, hevjax.replay_under_rules(sol, rules, 5), [nedc_part], per_cycle=True)
+    assert float(s.fuel[0]) == pytest.approx(float(sol.fuel[0]), rel=1e-9)  # the rule changed nothing
+    counts = {k: int(v[0]) for k, v in s.rules.items()}
+    assert counts["short_by_no_admissible"] == 0 and counts["short_by_outer_rule"] == 0
+    assert int(s.short_dwells[0]) == sum(v for k, v in counts.items() if k.startswith("short_by_"))
+    # the constrained optimum costs at least the unconstrained one on the same grid
+    free = hevjax.dp_solve_cycles(params, [nedc_part], n_soc=21, n_torques=5)
+    assert float(sol.fuel[0]) >= float(free.fuel[0]) - 1e-9
+
+
+def test_without_a_dwell_the_dwell_dp_is_the_unconstrained_dp(params, nedc_part):
+    """A 1 s dwell holds nothing and a steep deceleration of 1e3 m/s^2 never fires: the same optimum."""
+    rules = _rules(1.0, steep=1e3)
+    assert hevjax.hold_steps(1.0, 1.0) == 1
+    a = hevjax.dp_solve_cycles_dwell(params, [nedc_part], rules, n_soc=21, n_torques=5)
+    b = hevjax.dp_solve_cycles(params, [nedc_part], n_soc=21, n_torques=5)
+    assert float(a.fuel[0]) == pytest.approx(float(b.fuel[0]), rel=1e-12)
+    # the same controls but at ties (equal cost, another candidate index)
+    assert np.mean(a.choice[0] == b.choice[0]) > 0.99
