@@ -77,3 +77,21 @@ def test_without_a_dwell_the_dwell_dp_is_the_unconstrained_dp(params, nedc_part)
     assert float(a.fuel[0]) == pytest.approx(float(b.fuel[0]), rel=1e-12)
     # the same controls but at ties (equal cost, another candidate index)
     assert np.mean(a.choice[0] == b.choice[0]) > 0.99
+
+
+@pytest.mark.slow
+def test_dp_dwell_is_a_strategy_of_the_cli(params, tmp_path, capsys):
+    """``hevjax simulate --strategy dp-dwell``: the constrained optimum replayed through the rule."""
+    import json
+
+    from hevjax._cli import main
+
+    c = hevjax.load_cycle("nedc")
+    path = tmp_path / "part.csv"
+    np.savetxt(path, np.column_stack([np.arange(201.0), c.speed[:201]]), delimiter=",", header="time_s,speed_ms",
+               comments="")
+    out = tmp_path / "r.json"
+    assert main(["simulate", "--strategy", "dp-dwell", "--cycles", str(path), "--json", str(out), "--quiet"]) == 0
+    r = json.loads(out.read_text())
+    assert r["minimum_dwell_s"] == 20.0 and all(r["dp_feasible"])
+    assert r["rule_counts"]["short_by_no_admissible"] == 0

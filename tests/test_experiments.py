@@ -25,6 +25,7 @@ SMOKE = {
     "calibration_report.py": ["--cycles", "nedc", "--only", "ecms", "--smoke", "--out", "{tmp}/cal.json"],
     "cycles_report.py": ["--smoke", "--out", "{tmp}"],
     "dp_examples.py": ["--smoke"],
+    "dwell_dp_report.py": ["--smoke", "--out", "{tmp}/dwell.json"],
     "ecms_report.py": ["--smoke", "--out", "{tmp}"],
     "results_tables.py": [str(ROOT / "docs" / "study")],
     "sdp_mlp_report.py": ["--smoke", "--out", "{tmp}/mlp.json"],

@@ -52,21 +52,23 @@ def dwell_rule(spec=None) -> MinimumDwell:
 def dwell_dp_model(params, rule: MinimumDwell, n_torques: int, n_hold: int) -> SplitModel:
     """The generic DP's model of the vehicle under ``rule``: state ``(SOC, mode)`` (module
     docstring), control the candidate index of :func:`hevjax.engine_candidates`, stage cost the
-    fuel (kg). Infeasible: an inadmissible candidate, or one the rule does not allow."""
+    fuel (kg). Infeasible: an inadmissible candidate, or one the rule does not allow. The
+    exogenous input of a step is ``(demand, off)``: its :class:`~hevjax.Demand` and the
+    :func:`hevjax.drive_stage` of the engine-off control (see :func:`dwell_exogenous`)."""
 
-    def control_part(u, demand):
+    def control_part(u, exogenous):
+        demand, _ = exogenous
         controls = engine_candidates(params, demand, n_torques)
-        pick = lambda i: Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])  # noqa: E731
-        # the engine-off candidate too: whether the motor alone fails is an override of the rule
-        return drive_stage(params, pick(u[0]), demand), drive_stage(params, pick(0), demand), \
-            demand_impossible(params, demand, n_torques)
+        control = Control(engine_on=controls.engine_on[u[0]], engine_torque=controls.engine_torque[u[0]])
+        return drive_stage(params, control, demand), demand_impossible(params, demand, n_torques)
 
-    def state_part(x, u, m, demand):
-        point, off, impossible = m
+    def state_part(x, u, m, exogenous):
+        (point, impossible), (demand, off) = m, exogenous
         soc, mode = x[0], jnp.round(x[1]).astype(jnp.int32)
         engine_on = mode >= n_hold
         held = mode - n_hold * engine_on + 1  # steps in the present engine state, capped at n_hold
         state = PowertrainState(soc=soc, engine_on=engine_on)
+        # per node, not per control: the engine-off candidate (its drive point is the step's) and the rule
         motor_alone_fails = battery_stage(params, soc, off).status != 0
         own, _ = rule.constraint(params, state, held * params.time_step, demand, motor_alone_fails)
         r = battery_stage(params, soc, point)
@@ -77,6 +79,13 @@ def dwell_dp_model(params, rule: MinimumDwell, n_torques: int, n_hold: int) -> S
         return jnp.stack([r.soc, mode_next.astype(x.dtype)]), r.fuel, ok
 
     return SplitModel(control_part, state_part)
+
+
+def dwell_exogenous(params, demand):
+    """The exogenous series of :func:`dwell_dp_model`: per step the demand and the drive stage of
+    the engine-off control (computed once per step, outside the per-node loop)."""
+    off = Control(engine_on=jnp.zeros((), bool), engine_torque=jnp.zeros((), params.soc_target.dtype))
+    return demand, jax.vmap(lambda d: drive_stage(params, off, d))(demand)
 
 
 @cached_program
@@ -93,10 +102,10 @@ def _dwell_dp_batch(params, rule, speed, slope, n_steps, soc_grid, n_torques, n_
     x0 = jnp.stack([params.soc_initial, jnp.asarray(n_hold - 1, dtype)])  # engine off, free to start
 
     def one(v, th, n):
-        demand = cycle_demand(params, v, th)
+        exogenous = dwell_exogenous(params, cycle_demand(params, v, th))
         mask = jnp.arange(v.shape[0] - 1) < n
-        sol = dp_solve(model, grids, dp_controls(n_torques), demand, (low, high), x0, mask=mask, boundary=boundary,
-                       memory_mb=memory_mb)
+        sol = dp_solve(model, grids, dp_controls(n_torques), exogenous, (low, high), x0, mask=mask,
+                       boundary=boundary, memory_mb=memory_mb)
         return sol.controls, sol.total_cost, sol.feasible, sol.states[-1, 0]
 
     return jax.vmap(one)(speed, slope, n_steps)
