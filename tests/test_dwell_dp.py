@@ -54,14 +54,20 @@ def nedc_part():
     return hevjax.Cycle("nedc_300", c.speed[:301], c.slope[:301])
 
 
-def test_replay_through_the_rule_is_the_dp_path_and_every_short_dwell_has_an_override(params, nedc_part):
+@pytest.mark.parametrize("all_four", [False, True], ids=["dwell", "all four rules"])
+def test_replay_through_the_rule_is_the_dp_path_and_every_short_dwell_has_an_override(params, nedc_part, all_four):
     rules = _rules(20.0)
+    if all_four:
+        rules = dataclasses.replace(rules, noise=True, high_speed=True, deceleration=True)
     sol = hevjax.dp_solve_cycles_dwell(params, [nedc_part], rules, n_soc=21, n_torques=5)
     assert bool(sol.feasible[0])
     s = hevjax.simulate_cycles(params, hevjax.replay_under_rules(sol, rules, 5), [nedc_part], per_cycle=True)
     assert float(s.fuel[0]) == pytest.approx(float(sol.fuel[0]), rel=1e-9)  # the rule changed nothing
     counts = {k: int(v[0]) for k, v in s.rules.items()}
-    assert counts["short_by_no_admissible"] == 0 and counts["short_by_outer_rule"] == 0
+    assert counts["short_by_no_admissible"] == 0
+    assert (counts["short_by_outer_rule"] == 0) or all_four
+    if all_four:
+        assert counts["noise_off_steps"] > 0 and counts["deceleration_off_steps"] > 0  # the rules bind here
     assert int(s.short_dwells[0]) == sum(v for k, v in counts.items() if k.startswith("short_by_"))
     # the constrained optimum costs at least the unconstrained one on the same grid
     free = hevjax.dp_solve_cycles(params, [nedc_part], n_soc=21, n_torques=5)

@@ -165,24 +165,37 @@ class NoiseRules(_Rule):
         w = jnp.clip((speed - self.off_below) / (self.cap_until - self.off_below), 0.0, 1.0)
         return lo + w * (hi - lo)
 
-    def step_constrained(self, params, state, controller_state, demand, constraint):
-        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
-        inner_state, counts = controller_state
+    def capped_control(self, params, demand) -> Control:
+        """The engine on at the rule-2 cap of the step's speed."""
+        return Control(engine_on=jnp.ones((), bool), engine_torque=self.torque_cap(params, demand.speed))
+
+    def constraint(self, params, state, demand, motor_alone_fails, cap_fails):
+        """The rule's constraint at ``state``: engine off at low speed, the torque capped at mid
+        speed, each suspended with the SOC near a bound or where the powertrain fails under it
+        (``motor_alone_fails``: the engine-off control, ``cap_fails``: :meth:`capped_control`,
+        report a Status bit). Returns the constraint and the flags ``(force_off, apply_cap,
+        suspended)``; also the transition model of :func:`hevjax.dp_solve_cycles_dwell`."""
         v = demand.speed
         soc = _soc_near_bound(params, state, self.soc_margin)
         low = (v > 0) & (v < self.off_below)
         mid = (v >= self.off_below) & (v < self.cap_until)
-        cap = self.torque_cap(params, v)
-        capped = Control(engine_on=jnp.ones((), bool), engine_torque=cap)
-        cap_fails = (step(params, state, capped, demand).status != 0) & (wheel_demand(params, demand)[0] > 0)
-        suspend_off = low & (soc | _motor_alone_fails(params, state, demand))
+        cap_fails = cap_fails & (wheel_demand(params, demand)[0] > 0)
+        suspend_off = low & (soc | motor_alone_fails)
         suspend_cap = mid & (soc | cap_fails)
         force_off = low & ~suspend_off
         apply_cap = mid & ~suspend_cap
         own = EngineConstraint(force=jnp.where(force_off, OFF, FREE).astype(jnp.int32),
-                               torque_cap=jnp.where(apply_cap, cap, jnp.inf))
+                               torque_cap=jnp.where(apply_cap, self.torque_cap(params, v), jnp.inf))
+        return own, (force_off, apply_cap, suspend_off | suspend_cap)
+
+    def step_constrained(self, params, state, controller_state, demand, constraint):
+        constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
+        inner_state, counts = controller_state
+        cap_fails = step(params, state, self.capped_control(params, demand), demand).status != 0
+        own, (force_off, apply_cap, suspended) = self.constraint(
+            params, state, demand, _motor_alone_fails(params, state, demand), cap_fails)
         control, inner_state = self.inner.step_constrained(params, state, inner_state, demand, constraint.combine(own))
-        add = [force_off, apply_cap & control.engine_on, suspend_off | suspend_cap]
+        add = [force_off, apply_cap & control.engine_on, suspended]
         counts = {k: counts[k] + a.astype(jnp.int32) for k, a in zip(self.COUNTERS, add)}
         return control, (inner_state, counts)
 
@@ -198,13 +211,21 @@ class HighSpeedRule(_Rule):
     def init(self, params):
         return (self.inner.init(params), jnp.zeros((), bool), _counts(self.COUNTERS, [0]))
 
+    def advance(self, active, demand):
+        """Whether the rule holds the engine on at this step, from whether it did at the last."""
+        v = demand.speed
+        return (v > self.on_above) | (active & (v >= self.release_below))
+
+    @staticmethod
+    def constraint(params, active):
+        return EngineConstraint(force=jnp.where(active, ON, FREE).astype(jnp.int32),
+                                torque_cap=jnp.asarray(jnp.inf, params.soc_target.dtype))
+
     def step_constrained(self, params, state, controller_state, demand, constraint):
         constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
         inner_state, active, counts = controller_state
-        v = demand.speed
-        active = (v > self.on_above) | (active & (v >= self.release_below))
-        own = EngineConstraint(force=jnp.where(active, ON, FREE).astype(jnp.int32),
-                               torque_cap=jnp.asarray(jnp.inf, params.soc_target.dtype))
+        active = self.advance(active, demand)
+        own = self.constraint(params, active)
         control, inner_state = self.inner.step_constrained(params, state, inner_state, demand, constraint.combine(own))
         counts = {k: counts[k] + a.astype(jnp.int32) for k, a in zip(self.COUNTERS, [active])}
         return control, (inner_state, active, counts)
@@ -220,16 +241,25 @@ class DecelerationRule(_Rule):
     def init(self, params):
         return (self.inner.init(params), jnp.zeros((), params.soc_target.dtype), _counts(self.COUNTERS, [0]))
 
+    def advance(self, params, negative_for, demand):
+        """``(fire, negative_for)``: whether the rule forces the engine off at this step, and the
+        time the wheel torque has been negative after it (s)."""
+        negative = wheel_demand(params, demand)[0] < 0
+        fire = negative & (negative_for >= self.after)
+        return fire, jnp.where(negative, negative_for + params.time_step, 0.0)
+
+    @staticmethod
+    def constraint(params, fire):
+        return EngineConstraint(force=jnp.where(fire, OFF, FREE).astype(jnp.int32),
+                                torque_cap=jnp.asarray(jnp.inf, params.soc_target.dtype))
+
     def step_constrained(self, params, state, controller_state, demand, constraint):
         constraint = EngineConstraint.free() if constraint is None else constraint  # an outer rule's, or none
         inner_state, negative_for, counts = controller_state
-        negative = wheel_demand(params, demand)[0] < 0
-        fire = negative & (negative_for >= self.after)
-        own = EngineConstraint(force=jnp.where(fire, OFF, FREE).astype(jnp.int32),
-                               torque_cap=jnp.asarray(jnp.inf, params.soc_target.dtype))
-        control, inner_state = self.inner.step_constrained(params, state, inner_state, demand, constraint.combine(own))
+        fire, negative_for = self.advance(params, negative_for, demand)
+        control, inner_state = self.inner.step_constrained(params, state, inner_state, demand,
+                                                           constraint.combine(self.constraint(params, fire)))
         counts = {k: counts[k] + a.astype(jnp.int32) for k, a in zip(self.COUNTERS, [fire])}
-        negative_for = jnp.where(negative, negative_for + params.time_step, 0.0)
         return control, (inner_state, negative_for, counts)
 
 

@@ -1,12 +1,15 @@
-"""DP under the minimum dwell time: the optimum that an on-line strategy wrapped in
-:class:`hevjax.MinimumDwell` can reach at best (issue 19; docs/driveability.md).
+"""DP under the driveability rules: the optimum that an on-line strategy wrapped in
+:class:`hevjax.MinimumDwell` (and the other rules) can reach at best (issue 19;
+docs/driveability.md).
 
 The state adds the engine state and the time spent in it to the SOC: a mode axis of ``2 D``
 nodes, ``D = ceil(min_dwell / time_step)``; mode ``e D + t - 1`` is engine state ``e`` held for
 ``t`` steps (``t = D``: ``min_dwell`` or more, free; the start is engine off and free). The
 transition is the rule's own (:meth:`MinimumDwell.constraint`): within the dwell the engine
 keeps its state unless an override fires (SOC within ``soc_margin`` of a bound, standstill, the
-motor alone unable to meet the demand); a steep deceleration forces it off. The mode's next
+motor alone unable to meet the demand); a steep deceleration forces it off. The noise,
+high-speed and deceleration rules, where switched on, add their constraints by their own
+``constraint`` methods (the last two depend on the cycle alone). The mode's next
 value is always a node, so its interpolation is exact. Built on the generic solver
 (:func:`hevjax.dp.dp_solve`, level-set boundary): the step is :func:`hevjax.drive_stage` per
 control and :func:`hevjax.battery_stage` per node, as in the unconstrained vehicle DP. The
@@ -28,7 +31,7 @@ from .._results import DPSolution
 from ..model._powertrain import Control, PowertrainState, battery_stage, candidate_count, drive_stage, engine_candidates
 from ..solvers._dp import SplitModel, UniformGrid, dp_solve
 from ._control import Thermal, admissible, demand_impossible
-from ._driveability import MinimumDwell
+from ._driveability import DecelerationRule, HighSpeedRule
 from ._vehicle_dp import dp_controls, solve_in_chunks, solve_on_soc_grids
 
 
@@ -37,42 +40,64 @@ def hold_steps(min_dwell_s: float, time_step: float) -> int:
     return max(1, math.ceil(float(min_dwell_s) / float(time_step) - 1e-9))
 
 
-def dwell_rule(spec=None) -> MinimumDwell:
-    """The :class:`MinimumDwell` of a :class:`~hevjax._config.DriveabilitySpec` (default: the
-    shipped strategy config's; its dwell time whether or not the switch is on)."""
+def dwell_rules(spec=None):
+    """The rules of a :class:`~hevjax._config.DriveabilitySpec` (default: the shipped strategy
+    config's) as :func:`hevjax.with_driveability` builds them, the minimum dwell always on:
+    ``{rule class name: rule}``."""
+    import dataclasses
+
+    from ._driveability import _Rule, with_driveability
+
     if spec is None:
         from ..model._config import load_strategy_config
 
         spec = load_strategy_config().driveability
-    f = lambda x: jnp.asarray(x, float)  # noqa: E731
-    return MinimumDwell(inner=Thermal(), min_dwell=f(spec.minimum_dwell_s), soc_margin=f(spec.soc_margin),
-                        steep_deceleration=f(spec.steep_deceleration))
+    chain, found = with_driveability(Thermal(), dataclasses.replace(spec, minimum_dwell=True)), {}
+    while isinstance(chain, _Rule):
+        found[type(chain).__name__] = chain
+        chain = chain.inner
+    return found
 
 
-def dwell_dp_model(params, rule: MinimumDwell, n_torques: int, n_hold: int) -> SplitModel:
-    """The generic DP's model of the vehicle under ``rule``: state ``(SOC, mode)`` (module
-    docstring), control the candidate index of :func:`hevjax.engine_candidates`, stage cost the
-    fuel (kg). Infeasible: an inadmissible candidate, or one the rule does not allow. The
-    exogenous input of a step is ``(demand, off)``: its :class:`~hevjax.Demand` and the
-    :func:`hevjax.drive_stage` of the engine-off control (see :func:`dwell_exogenous`)."""
+def dwell_dp_model(params, rules: dict, n_torques: int, n_hold: int) -> SplitModel:
+    """The generic DP's model of the vehicle under ``rules`` (:func:`dwell_rules`): state
+    ``(SOC, mode)`` (module docstring), control the candidate index of
+    :func:`hevjax.engine_candidates`, stage cost the fuel (kg). Infeasible: an inadmissible
+    candidate, or one the rules do not allow (their constraints combined as
+    :func:`hevjax.with_driveability` nests them: the outer wins). The exogenous input of a step
+    is :func:`dwell_exogenous`'s."""
+    dwell = rules["MinimumDwell"]
+    noise = rules.get("NoiseRules")
 
     def control_part(u, exogenous):
-        demand, _ = exogenous
+        demand = exogenous["demand"]
         controls = engine_candidates(params, demand, n_torques)
         control = Control(engine_on=controls.engine_on[u[0]], engine_torque=controls.engine_torque[u[0]])
-        return drive_stage(params, control, demand), demand_impossible(params, demand, n_torques)
+        return drive_stage(params, control, demand), control, demand_impossible(params, demand, n_torques)
+
+    def constraint(state, held, exogenous):
+        """The rules' combined constraint at a node (not per control)."""
+        demand = exogenous["demand"]
+        motor_alone_fails = battery_stage(params, state.soc, exogenous["off"]).status != 0
+        c, _ = dwell.constraint(params, state, held * params.time_step, demand, motor_alone_fails)
+        if noise is not None:
+            cap_fails = battery_stage(params, state.soc, exogenous["capped"]).status != 0
+            c = noise.constraint(params, state, demand, motor_alone_fails, cap_fails)[0].combine(c)
+        if "HighSpeedRule" in rules:
+            c = HighSpeedRule.constraint(params, exogenous["high_speed"]).combine(c)
+        if "DecelerationRule" in rules:
+            c = DecelerationRule.constraint(params, exogenous["deceleration"]).combine(c)
+        return c
 
     def state_part(x, u, m, exogenous):
-        (point, impossible), (demand, off) = m, exogenous
+        point, control, impossible = m
         soc, mode = x[0], jnp.round(x[1]).astype(jnp.int32)
         engine_on = mode >= n_hold
         held = mode - n_hold * engine_on + 1  # steps in the present engine state, capped at n_hold
-        state = PowertrainState(soc=soc, engine_on=engine_on)
-        # per node, not per control: the engine-off candidate (its drive point is the step's) and the rule
-        motor_alone_fails = battery_stage(params, soc, off).status != 0
-        own, _ = rule.constraint(params, state, held * params.time_step, demand, motor_alone_fails)
+        allowed = constraint(PowertrainState(soc=soc, engine_on=engine_on), held, exogenous)
         r = battery_stage(params, soc, point)
-        ok = admissible(r.status, u[0] == n_torques, impossible) & own.allows(point.engine_on, point.engine_torque)
+        ok = admissible(r.status, u[0] == n_torques, impossible) & allowed.allows(control.engine_on,
+                                                                                 control.engine_torque)
         event = point.engine_on != engine_on
         held_next = jnp.where(event, 1, jnp.minimum(held + 1, n_hold))
         mode_next = n_hold * point.engine_on + held_next - 1
@@ -81,19 +106,36 @@ def dwell_dp_model(params, rule: MinimumDwell, n_torques: int, n_hold: int) -> S
     return SplitModel(control_part, state_part)
 
 
-def dwell_exogenous(params, demand):
-    """The exogenous series of :func:`dwell_dp_model`: per step the demand and the drive stage of
-    the engine-off control (computed once per step, outside the per-node loop)."""
+def dwell_exogenous(params, rules: dict, demand) -> dict:
+    """The exogenous series of :func:`dwell_dp_model`, per step: the demand, the drive stage of
+    the engine-off control and (noise rules) of the capped control, computed once per step
+    outside the per-node loop, and the states of the rules that depend on the cycle alone (the
+    high-speed rule's hysteresis, the deceleration rule's firing)."""
     off = Control(engine_on=jnp.zeros((), bool), engine_torque=jnp.zeros((), params.soc_target.dtype))
-    return demand, jax.vmap(lambda d: drive_stage(params, off, d))(demand)
+    out = dict(demand=demand, off=jax.vmap(lambda d: drive_stage(params, off, d))(demand))
+    if "NoiseRules" in rules:
+        noise = rules["NoiseRules"]
+        out["capped"] = jax.vmap(lambda d: drive_stage(params, noise.capped_control(params, d), d))(demand)
+    if "HighSpeedRule" in rules:
+        rule = rules["HighSpeedRule"]
+        _, out["high_speed"] = jax.lax.scan(lambda a, d: (rule.advance(a, d),) * 2, jnp.zeros((), bool), demand)
+    if "DecelerationRule" in rules:
+        rule = rules["DecelerationRule"]
+
+        def advance(negative_for, d):
+            fire, negative_for = rule.advance(params, negative_for, d)
+            return negative_for, fire
+
+        _, out["deceleration"] = jax.lax.scan(advance, jnp.zeros((), params.soc_target.dtype), demand)
+    return out
 
 
 @cached_program
-def _dwell_dp_batch(params, rule, speed, slope, n_steps, soc_grid, n_torques, n_hold, soc_tolerance, boundary,
+def _dwell_dp_batch(params, rules, speed, slope, n_steps, soc_grid, n_torques, n_hold, soc_tolerance, boundary,
                     memory_mb):
     from ..model._powertrain import cycle_demand
 
-    model = dwell_dp_model(params, rule, n_torques, n_hold)
+    model = dwell_dp_model(params, rules, n_torques, n_hold)
     eps = 1e-9  # grid nodes on the edge of the window belong to it
     dtype = params.soc_initial.dtype
     grids = (soc_grid, UniformGrid(jnp.zeros((), dtype), jnp.asarray(2 * n_hold - 1, dtype), 2 * n_hold))
@@ -102,7 +144,7 @@ def _dwell_dp_batch(params, rule, speed, slope, n_steps, soc_grid, n_torques, n_
     x0 = jnp.stack([params.soc_initial, jnp.asarray(n_hold - 1, dtype)])  # engine off, free to start
 
     def one(v, th, n):
-        exogenous = dwell_exogenous(params, cycle_demand(params, v, th))
+        exogenous = dwell_exogenous(params, rules, cycle_demand(params, v, th))
         mask = jnp.arange(v.shape[0] - 1) < n
         sol = dp_solve(model, grids, dp_controls(n_torques), exogenous, (low, high), x0, mask=mask,
                        boundary=boundary, memory_mb=memory_mb)
@@ -115,9 +157,11 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 101,
                           soc_tolerance: float | None = None, bucket_steps: int = 1200, chunk: int = 4,
                           refine_infeasible: bool = True, boundary="level_set", memory_mb: float = 2048.0,
                           progress=None) -> DPSolution:
-    """The fuel-optimal control of each cycle under the minimum dwell time of ``rules`` (a
-    :class:`~hevjax._config.DriveabilitySpec`, default the shipped config's: 20 s, its
-    overrides), a :class:`hevjax.DPSolution` as :func:`hevjax.dp_solve_cycles` gives (fuel in kg).
+    """The fuel-optimal control of each cycle under the driveability rules of ``rules`` (a
+    :class:`~hevjax._config.DriveabilitySpec`, default the shipped config's): the minimum dwell
+    time always (``minimum_dwell_s``, with its overrides), and the noise, high-speed and
+    deceleration rules where ``rules`` switches them on. A :class:`hevjax.DPSolution` as
+    :func:`hevjax.dp_solve_cycles` gives (fuel in kg).
 
     ``n_soc`` SOC nodes over the window (coarser than the unconstrained DP's default: the state
     has ``2 D`` times as many nodes; docs/driveability.md shows the fuel against ``n_soc``);
@@ -125,8 +169,8 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 101,
     controls with ``with_driveability(Replay(choice), rules)``."""
     from .._limits import check_memory, dp_memory_bytes
 
-    rule = dwell_rule(rules)
-    n_hold = hold_steps(rule.min_dwell, params.time_step)
+    chain = dwell_rules(rules)
+    n_hold = hold_steps(chain["MinimumDwell"].min_dwell, params.time_step)
 
     def fill(out, which, n, tolerance, method):
         longest = max(cycles[i].n_steps for i in which)
@@ -140,7 +184,7 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 101,
         soc_grid = UniformGrid(b.soc_min, b.soc_max, n)
 
         def solve(speed, slope, n_steps, memory_per_cycle):
-            return _dwell_dp_batch(params, rule, speed, slope, n_steps, soc_grid, n_torques, n_hold,
+            return _dwell_dp_batch(params, chain, speed, slope, n_steps, soc_grid, n_torques, n_hold,
                                    jnp.asarray(tolerance), method, memory_per_cycle)
 
         solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, progress)

@@ -72,19 +72,19 @@ def _dp(params, cycles, strategy_config, progress):
 
 
 def _dp_dwell(params, cycles, strategy_config, progress):
-    """The optimum under the minimum dwell time of the config's driveability rules (on whether or
-    not the config switches it on), replayed through the rule."""
+    """The optimum under the config's driveability rules, the minimum dwell time on whether or not
+    the config switches it on, replayed through the rules."""
     import dataclasses
 
     from ..model._config import load_strategy_config
     from ..strategies._dwell_dp import dp_solve_cycles_dwell, replay_under_rules
 
-    rules = dataclasses.replace(load_strategy_config(strategy_config).driveability, minimum_dwell=True, noise=False,
-                                high_speed=False, deceleration=False)
+    rules = dataclasses.replace(load_strategy_config(strategy_config).driveability, minimum_dwell=True)
     r = dp_solve_cycles_dwell(params, cycles, rules, progress=progress)
     info = dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r.fuel, r.feasible)],
                 dp_feasible=r.feasible.tolist(), soc_points=r.soc_points.tolist(),
                 minimum_dwell_s=rules.minimum_dwell_s, optimum_feasible=r.feasible.tolist(),
+                driveability=[k for k in ("minimum_dwell", "noise", "high_speed", "deceleration") if getattr(rules, k)],
                 optimum_reason=[None if ok else f"DP under the dwell time: no admissible path reaches the final SOC "
                                 f"window on the {n}-point SOC grid" for ok, n in zip(r.feasible, r.soc_points)])
     return replay_under_rules(r, rules), True, info
