@@ -47,7 +47,7 @@ def convergence(params, names, grids, n_torques, log) -> dict:
         r = hevjax.dp_solve_cycles_dwell(params, cycles, dwell_rules(), n_soc=n, n_torques=n_torques,
                                          soc_tolerance=TOLERANCE)
         wall = time.perf_counter() - t
-        rows.append(dict(n_soc=n, fuel_kg=r.fuel.tolist(), feasible=r.feasible.tolist(),
+        rows.append(dict(n_soc=n, soc_points=r.soc_points.tolist(), fuel_kg=r.fuel.tolist(), feasible=r.feasible.tolist(),
                          soc_final=r.soc_final.tolist(), wall_s=wall))
         log(f"  {n} SOC nodes: fuel {np.round(r.fuel * 1e3, 2).tolist()} g, final SOC "
             f"{np.round(r.soc_final, 4).tolist()}, {wall:.1f} s (compilation included)")

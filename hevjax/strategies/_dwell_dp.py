@@ -153,7 +153,7 @@ def _dwell_dp_batch(params, rules, speed, slope, n_steps, soc_grid, n_torques, n
     return jax.vmap(one)(speed, slope, n_steps)
 
 
-def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 101, n_torques: int = 41,
+def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 201, n_torques: int = 41,
                           soc_tolerance: float | None = None, bucket_steps: int = 1200, chunk: int = 4,
                           refine_infeasible: bool = True, boundary="level_set", memory_mb: float = 2048.0,
                           progress=None) -> DPSolution:
