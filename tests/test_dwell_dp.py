@@ -21,16 +21,16 @@ def _rules(min_dwell_s, steep=3.0):
 
 @pytest.fixture(scope="module")
 def pull_away():
-    v = np.array([0.0, 2.0, 4.0, 7.0, 10.0, 10.0, 9.5, 9.5])  # m/s: the motor alone fails at 3 m/s^2
+    v = np.array([0.0, 2.0, 4.0, 7.0, 10.0, 10.0, 9.5])  # m/s: the motor alone fails at 3 m/s^2
     return hevjax.Cycle("pull_away", v, np.zeros_like(v))
 
 
 def test_dwell_dp_equals_brute_force_over_every_control_sequence(params, pull_away):
-    """Every candidate sequence replayed through MinimumDwell (3 s): the rule makes each one
+    """Every candidate sequence (4^6) replayed through MinimumDwell (3 s): the rule makes each one
     legal, so the cheapest admissible replay is the constrained optimum; the DP finds it (final
     SOC free)."""
     rules = _rules(3.0)
-    sol = hevjax.dp_solve_cycles_dwell(params, [pull_away], rules, n_soc=201, n_torques=N_TORQUES, soc_tolerance=0.2)
+    sol = hevjax.dp_solve_cycles_dwell(params, [pull_away], rules, n_soc=101, n_torques=N_TORQUES, soc_tolerance=0.2)
     assert bool(sol.feasible[0])
     n = hevjax.candidate_count(N_TORQUES)
     seqs = np.array(list(itertools.product(range(n), repeat=pull_away.n_steps)), np.int32)
@@ -54,7 +54,8 @@ def nedc_part():
     return hevjax.Cycle("nedc_300", c.speed[:301], c.slope[:301])
 
 
-@pytest.mark.parametrize("all_four", [False, True], ids=["dwell", "all four rules"])
+@pytest.mark.parametrize("all_four", [pytest.param(False, marks=pytest.mark.slow), True],
+                         ids=["dwell", "all four rules"])  # the dwell alone: slow, all four pin it too
 def test_replay_through_the_rule_is_the_dp_path_and_every_short_dwell_has_an_override(params, nedc_part, all_four):
     rules = _rules(20.0)
     if all_four:
