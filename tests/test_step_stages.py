@@ -204,7 +204,7 @@ def _new_grid(params, demand, controls, soc):
 
 
 @pytest.mark.parametrize("pack, jit", [pytest.param("shipped", False, marks=pytest.mark.slow), ("shipped", True),
-                                       ("weak", False), ("weak", True)])
+                                       pytest.param("weak", False, marks=pytest.mark.slow), ("weak", True)])
 def test_wltc_grid_equals_old_step(packs, pack, jit):
     """The whole WLTC x candidates x SOCs at the window's edges (every cut fires), batched
     as the DP batches it, equals the old step -- eagerly and under jit."""
