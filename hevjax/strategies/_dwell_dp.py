@@ -24,7 +24,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .._programs import cached_program
 from .._results import DPSolution
@@ -32,7 +31,7 @@ from ..model._powertrain import Control, PowertrainState, battery_stage, candida
 from ..solvers._dp import SplitModel, UniformGrid, dp_solve
 from ._control import Thermal, admissible, demand_impossible
 from ._driveability import DecelerationRule, HighSpeedRule
-from ._vehicle_dp import dp_controls, solve_in_chunks, solve_on_soc_grids
+from ._vehicle_dp import choices_array, dp_controls, solve_in_chunks, solve_on_soc_grids
 
 
 def hold_steps(min_dwell_s: float, time_step: float) -> int:
@@ -193,22 +192,21 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 201,
                               refine_infeasible=refine_infeasible)
 
 
-def choices_array(solution: DPSolution) -> np.ndarray:
-    """The per-cycle control sequences of a vehicle DP padded into one ``(n_cycles, longest)``
-    int32 array (for :class:`hevjax.Replay`)."""
-    longest = max(ch.size for ch in solution.choice)
-    out = np.zeros((len(solution.choice), longest), np.int32)
-    for i, ch in enumerate(solution.choice):
-        out[i, : ch.size] = ch
-    return out
-
-
 def replay_under_rules(solution: DPSolution, rules, n_torques: int = 41):
-    """The per-cycle controller that replays ``solution`` through the rules switched on in
-    ``rules`` (``with_driveability(Replay(choice), rules)``, every leaf with a leading cycle
-    axis: for ``simulate_cycles(..., per_cycle=True)``)."""
+    """The per-cycle controller that replays ``solution`` through the rules it was solved under
+    (``with_driveability(Replay(choice), rules)`` with the minimum dwell on, as in
+    :func:`dp_solve_cycles_dwell`; every leaf with a leading cycle axis: for
+    ``simulate_cycles(..., per_cycle=True)``)."""
+    import dataclasses
+
     from ._driveability import with_driveability
     from ._vehicle_dp import Replay
+
+    if rules is None:
+        from ..model._config import load_strategy_config
+
+        rules = load_strategy_config().driveability
+    rules = dataclasses.replace(rules, minimum_dwell=True)
 
     choice = jnp.asarray(choices_array(solution))
     n = choice.shape[0]

@@ -205,3 +205,13 @@ def solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, p
                 out["soc_final"][i] = float(xf[j])
             if progress is not None:
                 progress(int(idx[sel][-1]))
+
+
+def choices_array(solution: DPSolution) -> np.ndarray:
+    """The per-cycle control sequences of a vehicle DP padded into one ``(n_cycles, longest)``
+    int32 array (for :class:`hevjax.Replay`)."""
+    longest = max(ch.size for ch in solution.choice)
+    out = np.zeros((len(solution.choice), longest), np.int32)
+    for i, ch in enumerate(solution.choice):
+        out[i, : ch.size] = ch
+    return out

@@ -20,7 +20,7 @@ from ..cycles._generate import KINDS, classify
 from .._derived import cached_ecms_factor, cached_pmp_solve
 from ..strategies._ecms import ECMS
 from ..strategies._pmp import PMP
-from ..strategies._vehicle_dp import Replay, dp_solve_cycles
+from ..strategies._vehicle_dp import Replay, choices_array, dp_solve_cycles
 from ..model._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
 from ..model._powertrain import Status
 from .._results import GAIN_KEYS, StrategySummary
@@ -59,10 +59,7 @@ def _pmp(params, cycles, strategy_config, progress):
 
 def _dp(params, cycles, strategy_config, progress):
     r = dp_solve_cycles(params, cycles, progress=progress)
-    longest = max(c.n_steps for c in cycles)
-    choice = np.zeros((len(cycles), longest), np.int32)
-    for i, ch in enumerate(r.choice):
-        choice[i, : ch.size] = ch
+    choice = choices_array(r)
     info = dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r.fuel, r.feasible)],
                 dp_feasible=r.feasible.tolist(), soc_points=r.soc_points.tolist(),
                 optimum_feasible=r.feasible.tolist(),
