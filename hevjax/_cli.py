@@ -347,9 +347,30 @@ def _reproduce(args) -> int:
     return 0
 
 
+_INTERRUPT = {"seen": False}  # a Ctrl-C reached this process (see main)
+
+
+def _on_interrupt(signum, frame):
+    _INTERRUPT["seen"] = True
+    raise KeyboardInterrupt
+
+
+def check_interrupt() -> None:
+    """Raise ``KeyboardInterrupt`` if a Ctrl-C reached the process since :func:`main` began: the
+    exception raised by the signal can be lost on the way (raised inside a finalizer or a
+    callback, Python prints and drops it), so the progress log and the end of every command
+    check again."""
+    if _INTERRUPT["seen"]:
+        raise KeyboardInterrupt
+
+
 def _log(args):
-    return (lambda msg: None) if getattr(args, "quiet", False) else (
-        lambda msg: print(msg, file=sys.stderr, flush=True))
+    def log(msg):
+        check_interrupt()
+        if not getattr(args, "quiet", False):
+            print(msg, file=sys.stderr, flush=True)
+
+    return log
 
 
 def _cycles_list(args) -> int:
@@ -667,8 +688,16 @@ def _cache_clear(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
     import warnings
 
+    _INTERRUPT["seen"] = False
+    previous = signal.getsignal(signal.SIGINT)
+    # Python's own Ctrl-C handler only (an ignored SIGINT, e.g. of a background job, stays ignored)
+    own = previous is signal.default_int_handler and threading.current_thread() is threading.main_thread()
+    if own:
+        signal.signal(signal.SIGINT, _on_interrupt)
     try:
         args = build_parser().parse_args(argv)
         _enable_x64()
@@ -683,7 +712,9 @@ def main(argv: list[str] | None = None) -> int:
                 from .model._config import PlausibilityWarning
 
                 warnings.simplefilter("error", PlausibilityWarning)
-            return args.func(args)
+            code = args.func(args)
+            check_interrupt()
+            return code
     except (ValueError, Warning) as err:  # a Warning here is a --strict plausibility check
         print(f"hevjax: error: {err}", file=sys.stderr)
         return EXIT_ERROR
@@ -693,6 +724,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. piped into head
         sys.stderr.close()
         return 0
+    finally:
+        if own:
+            signal.signal(signal.SIGINT, previous)
 
 
 def run() -> None:

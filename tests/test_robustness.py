@@ -361,7 +361,6 @@ def test_initial_soc_outside_the_window_is_refused(params):
         hevjax.simulate(params, hevjax.Thermal(), batch, initial_soc=0.1)
 
 
-@pytest.mark.slow  # fails in the full default run of a fresh clone (2 of 2, stop 31), passes alone: under investigation
 def test_sigint_exits_130_with_one_line(tmp_path):
     env = dict(os.environ, HEVJAX_CACHE_DIR=str(tmp_path / "cache"))
     proc = subprocess.Popen([sys.executable, "-m", "hevjax", "compare", "--strategies", "thermal,heuristic",
@@ -378,6 +377,30 @@ def test_sigint_exits_130_with_one_line(tmp_path):
     proc.wait(timeout=60)
     assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1] == "hevjax: interrupted" and "Traceback" not in err
+
+
+def test_an_interrupt_lost_on_the_way_still_ends_the_command(monkeypatch, capsys):
+    """A KeyboardInterrupt dropped where Python drops exceptions (a finalizer, a callback) must not
+    let the command run on: the next progress line and the command's end raise it again."""
+    import hevjax._cli as cli
+
+    ran_on = []
+
+    def command(args):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)  # the handler of main raises here ...
+            time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass  # ... and something swallows it
+        cli._log(args)("the next phase")
+        ran_on.append(True)
+        return 0
+
+    monkeypatch.setattr(cli, "_cycles_list", command)
+    before = signal.getsignal(signal.SIGINT)
+    assert cli.main(["cycles", "list"]) == 130
+    assert not ran_on and capsys.readouterr().err.strip().splitlines()[-1] == "hevjax: interrupted"
+    assert signal.getsignal(signal.SIGINT) is before  # main leaves the handler as it found it
 
 
 def test_unwritable_cache_warns_and_keeps_the_result(params, tmp_path, monkeypatch):
