@@ -340,12 +340,22 @@ def _level_value(nodes, w, ok, off):
     return jnp.where(ok, value, jnp.inf)
 
 
+def _first_at(a, v):
+    """The first index along the last axis where ``a`` equals ``v`` (``a``'s minimum there): what
+    ``argmin`` gives, by two plain reductions (XLA:CPU's variadic argmin reduction is several times
+    slower); 0 where there is none (a NaN minimum, which the backward pass never produces)."""
+    n = a.shape[-1]
+    i = jnp.min(jnp.where(a == v[..., None], jnp.arange(n, dtype=jnp.int32), n), axis=-1)
+    return jnp.where(i < n, i, 0).astype(jnp.int32)
+
+
 def _argmin(a):
-    return jnp.argmin(a, axis=-1).astype(jnp.int32)
+    return _first_at(a, jnp.min(a, axis=-1))
 
 
 def _min_argmin(q):
-    return jnp.min(q, axis=-1), _argmin(q)
+    v = jnp.min(q, axis=-1)
+    return v, _first_at(q, v)
 
 
 def _reduce(boundary, trans, j_next, i_next, tie, shape):
@@ -492,8 +502,8 @@ def _reduce_chunked(problem: _Problem, exo, inter, j_next, i_next, chunk, n_chun
         return _merge(b, acc, r, k * chunk, problem.tie), None
 
     inf = jnp.full(n_states, jnp.inf)
-    last = jnp.full(n_states, jnp.iinfo(jnp.int32).max, jnp.int32)
-    init = (inf, last, inf) if isinstance(b, LevelSet) else (inf, last)
+    first = jnp.zeros(n_states, jnp.int32)  # where no chunk has a finite value: control 0, as argmin over all
+    init = (inf, first, inf) if isinstance(b, LevelSet) else (inf, first)
     red, _ = jax.lax.scan(body, init, (chunked(problem.controls), jax.tree_util.tree_map(chunked, inter),
                                        real, jnp.arange(n_chunks, dtype=jnp.int32)))
     return red
