@@ -31,7 +31,7 @@ from ._cache import (
     disable_compilation_cache,
     enable_compilation_cache,
 )
-from ._derived import cached_driver_model, cached_ecms_factor, cached_pmp_solve
+from ._derived import cached_driver_model, cached_ecms_factor, cached_lookahead_table, cached_pmp_solve
 from .model._config import (
     PlausibilityWarning,
     VehicleSpec,
@@ -43,6 +43,7 @@ from .model._config import (
 from .strategies._control import AbstractController, EngineConstraint, Heuristic, Thermal, enforce, least_unmet
 from .strategies._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
 from .strategies._ecms import ECMS, default_ecms_factor, match_psi
+from .strategies._ecms_predictive import LookaheadTable, PredictiveECMS, lookahead_table
 from .strategies._pmp import PMP, equivalence_factor, pmp_solve
 from .strategies._vehicle_dp import Replay, dp_controls, dp_solve_cycles, vehicle_dp_model
 from .strategies._dwell_dp import dp_solve_cycles_dwell, dwell_dp_model, dwell_rules, hold_steps, replay_under_rules

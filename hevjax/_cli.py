@@ -337,8 +337,9 @@ def _reproduce(args) -> int:
 
     check_writable(args.out, "--out", folder=True)
     _check_outputs(args, cache=True)
-    log(f"hevjax reproduce: the study on random100 -> {args.out} (about 9 minutes on 2 cores)")
-    out = reproduce(args.out, progress=log)
+    log(f"hevjax reproduce: the study on random100 -> {args.out} (about 9 minutes on 2 cores"
+        + ("; the regret table about 45 more)" if args.regret else ")"))
+    out = reproduce(args.out, progress=log, regret=args.regret)
     lines = [f"table {key.replace('_', '.')}: " + "; ".join(
         f"{r['strategy']} {r['fuel_l_per_100km']:.3f} ({r['fuel_l_per_100km_cycle_mean']:.3f})" for r in fuel)
         for key, fuel in ((k, [r for r in rows if "fuel_l_per_100km" in r]) for k, rows in out["tables"].items())
@@ -590,7 +591,10 @@ def _commands() -> tuple:
           (("--soc-points",), dict(type=int, default=None, help="SOC grid points (default: config, 41)"))]),
         (("reproduce",), "the whole study on random100: every table and figure", _reproduce,
          (("out", {"metavar": "DIR", "help": "output folder (tables as JSON and Markdown, PNGs)"}),
-          ("json", {"help": "also write every table as one JSON"}), "quiet"), []),
+          ("json", {"help": "also write every table as one JSON"}), "quiet"),
+         [(("--regret",), dict(action="store_true", help="also the regret table beyond the study: the DP under the "
+                                                        "driveability rules against SDP, ECMS and ecms-predictive "
+                                                        "(about 45 more minutes on 2 cores)"))]),
         (("cycles", "list"), "statistics of the shipped cycles", _cycles_list, ("json",),
          [(("--all",), dict(action="store_true", help="also the 100 cycles of random100"))]),
         (("cycles", "show"), "statistics (and a plot) of one cycle", _cycles_show, ("json", "quiet"),

@@ -115,3 +115,43 @@ def cached_pmp_solve(params, cycles: list, progress=None, **options):
     write_cached(path, "PMP co-states", lambda p: save_tree(p, PMP_COSTATE_FORMAT, {
         k: np.asarray(getattr(r, k), bool if k in _PMP_FLAGS else np.float64) for k in _PMP_FIELDS}))
     return r, path, False
+
+
+LOOKAHEAD_FORMAT = "hevjax.LookaheadTable/1"  # bump when lookahead_table's method changes its result
+_LOOKAHEAD_AXES = ("soc", "speed", "acceleration", "factor")
+
+
+def cached_lookahead_table(params, *, horizon_s: float = 20.0, model=None, **options):
+    """:func:`hevjax.lookahead_table` (driver model default: the reference one), cached, keyed by
+    the vehicle, the driver model, ``horizon_s`` and the options. Returns ``(table, path, was_cached)``."""
+    import inspect
+
+    import jax.numpy as jnp
+
+    from .cycles._generate import reference_driver_model
+    from .strategies._ecms_predictive import LookaheadTable, lookahead_table
+    from .strategies._sdp import fingerprint
+
+    model = reference_driver_model() if model is None else model
+    defaults = {k: v.default for k, v in inspect.signature(lookahead_table).parameters.items()
+                if v.kind is inspect.Parameter.KEYWORD_ONLY and k != "horizon_s"}
+    unknown = sorted(set(options) - set(defaults))
+    if unknown:
+        raise ValueError(f"lookahead_table options {unknown}; allowed: {sorted(defaults)}")
+    settings = {**defaults, **options, "horizon_s": float(horizon_s)}
+    path = artefact_path("lookahead", LOOKAHEAD_FORMAT, fingerprint(params), fingerprint(model),
+                         repr(tuple(sorted((k, tuple(np.asarray(v).ravel().tolist()) if np.ndim(v) else v)
+                                           for k, v in settings.items()))))
+    schema = {**{k: Field(FLOAT, ("n_" + k,), finite=True) for k in _LOOKAHEAD_AXES},
+              "expected": Field(FLOAT, (2, "n_soc", "n_speed", "n_acceleration", "n_factor"), finite=True),
+              "horizon_steps": Field(FLOAT, ())}
+    a = read_cached(path, lambda p: load_tree(p, "look-ahead table", LOOKAHEAD_FORMAT, schema, dict_skeleton)[0],
+                    "computing it again")
+    if a is not None:
+        return LookaheadTable(**{k: jnp.asarray(a[k]) for k in (*_LOOKAHEAD_AXES, "expected")},
+                              horizon_steps=int(a["horizon_steps"])), path, True
+    t = lookahead_table(params, model, horizon_s=horizon_s, **options)
+    write_cached(path, "look-ahead table", lambda p: save_tree(p, LOOKAHEAD_FORMAT, {
+        **{k: np.asarray(getattr(t, k), np.float64) for k in (*_LOOKAHEAD_AXES, "expected")},
+        "horizon_steps": np.float64(t.horizon_steps)}))
+    return t, path, False

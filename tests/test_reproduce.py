@@ -19,6 +19,7 @@ def test_reproduce_writes_every_table_and_figure(tmp_path):
         rows = json.loads((tmp_path / f"table_{t}.json").read_text())["rows"]
         assert rows and all("strategy" in r for r in rows)
         assert (tmp_path / f"table_{t}.md").read_text().startswith("# Table")
+    assert not (tmp_path / "table_regret.json").exists()  # beyond the study: on request (--regret)
     for f in FIGURES:
         assert os.path.getsize(tmp_path / "figures" / f"fig_{f}.png") > 1000
     t31 = {r["strategy"]: r for r in json.loads((tmp_path / "table_3_1.json").read_text())["rows"]}
@@ -26,3 +27,19 @@ def test_reproduce_writes_every_table_and_figure(tmp_path):
     for r in t31.values():
         assert {"fuel_l_per_100km", "fuel_l_per_100km_cycle_mean", "engine_events_per_min", "final_soc_pct",
                 "gain_vs_thermal_pct", "gain_vs_thermal_pct_cycle_mean"} <= set(r)
+
+
+@pytest.mark.slow
+def test_reproduce_with_regret_writes_the_regret_table(tmp_path):
+    """About an hour on 2 cores: the DP under the rules on random100, twice."""
+    from hevjax._cli import main
+
+    assert main(["reproduce", "--out", str(tmp_path), "--quiet", "--regret"]) == 0
+    regret = json.loads((tmp_path / "table_regret.json").read_text())["rows"]
+    assert {(r["rules"], r["strategy"]) for r in regret} == {
+        (rules, s) for rules in ("20 s dwell", "all four rules")
+        for s in ("DP under the rules", "SDP", "ECMS", "ecms-predictive")}
+    for r in regret:
+        assert r["gap_pct"] is not None and r["gap_pct"] >= -0.5  # the optimum under the same rules, to its grid
+    assert (tmp_path / "table_regret.md").read_text().startswith("# Regret")
+    assert json.loads((tmp_path / "table_predictive_sweep.json").read_text())["rows"]

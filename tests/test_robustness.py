@@ -68,6 +68,12 @@ def small_sdp(params):
     return m
 
 
+@pytest.fixture(scope="module")
+def small_lookahead(params):
+    return hevjax.lookahead_table(params, horizon_s=5.0, soc_points=3, n_torques=5, factor=(1.0, 3.0, 5.0),
+                                  speed_step=6.0, acceleration_step=1.0, acceleration_limit=3.0)
+
+
 def _random_cycle(accelerations, grades):
     v = np.zeros(N_STEPS + 1)
     for k, a in enumerate(accelerations):
@@ -76,7 +82,7 @@ def _random_cycle(accelerations, grades):
     return Cycle(name="random", speed=v, slope=slope)
 
 
-def _controllers(params, cycle, sdp_map):
+def _controllers(params, cycle, sdp_map, lookahead):
     """(name, controller, per_cycle) of every strategy on ``cycle``."""
     pmp = hevjax.pmp_solve(params, [cycle], n_torques=N_TORQUES, iterations=6, bucket_steps=N_STEPS)
     dp = hevjax.dp_solve_cycles(params, [cycle], n_soc=81, n_torques=N_TORQUES, bucket_steps=N_STEPS,
@@ -85,6 +91,10 @@ def _controllers(params, cycle, sdp_map):
             ("heuristic", hevjax.Heuristic.from_config(), False),
             ("ecms", hevjax.ECMS(s0=jnp.asarray(2.5), kp=jnp.asarray(2.0), psi=jnp.asarray(0.0),
                                  n_torques=N_TORQUES), False),
+            ("ecms-predictive", hevjax.MinimumDwell(
+                inner=hevjax.PredictiveECMS(s0=jnp.asarray(2.5), kp=jnp.asarray(2.0), psi=jnp.asarray(1e-4),
+                                            lookahead_weight=jnp.asarray(1.0), table=lookahead, n_torques=N_TORQUES),
+                min_dwell=jnp.asarray(5.0), soc_margin=jnp.asarray(0.02), steep_deceleration=jnp.asarray(1.5)), False),
             ("sdp", hevjax.SDP(map=sdp_map), False),
             ("pmp", hevjax.PMP(costate=jnp.asarray(pmp.costate), n_torques=N_TORQUES), True),
             ("dp", hevjax.Replay(choice=jnp.asarray(dp.choice[0])[None], n_torques=N_TORQUES), True)]
@@ -109,10 +119,10 @@ def _check_run(params, name, sol):
 @settings(max_examples=5, deadline=None)
 @given(accelerations=st.lists(st.floats(-3.0, 3.0), min_size=N_STEPS, max_size=N_STEPS),
        grades=st.lists(st.floats(-0.20, 0.20), min_size=4, max_size=4))
-def test_every_strategy_keeps_soc_in_the_window(params, small_sdp, accelerations, grades):
+def test_every_strategy_keeps_soc_in_the_window(params, small_sdp, small_lookahead, accelerations, grades):
     cycle = _random_cycle(accelerations, grades)
     batch = hevjax.batch_cycles([cycle])
-    for name, ctrl, per_cycle in _controllers(params, cycle, small_sdp):
+    for name, ctrl, per_cycle in _controllers(params, cycle, small_sdp, small_lookahead):
         run = hevjax.simulate_per_cycle if per_cycle else hevjax.simulate
         _check_run(params, name, run(params, ctrl, batch, trajectory=True))
 

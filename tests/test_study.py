@@ -130,3 +130,23 @@ def test_sweep_table_shows_settings_as_given_and_the_sweep_figures():
     md = t.to_markdown().splitlines()
     assert md[0] == "# alpha sweep" and md[2].startswith("| alpha | l/100km | corrected | events/min |")
     assert md[4].startswith("| 0.0005 | 5.100 | 5.000 | 1.000 |") and md[4].endswith("| True | True |")
+
+
+def test_regret_rows_take_the_gap_to_the_optimum_and_count_cycles_below_it():
+    from hevjax.study import _regret as regret
+
+    def result(fuel, per_cycle):
+        return {"fuel_l_per_100km_corrected": fuel, "fuel_l_per_100km_corrected_cycle_mean": fuel + 0.1,
+                "fuel_l_per_100km": fuel + 0.2, "engine_events_per_min": 1.5, "short_dwell_share": 0.25,
+                "final_soc_min": 0.41, "soc_min": 0.35, "feasible": True,
+                "per_cycle": {f"c{i}": {"fuel_l_per_100km_corrected": v} for i, v in enumerate(per_cycle)}}
+
+    optimum = result(5.0, [4.0, 6.0, None])
+    t = regret.regret_table({"20 s dwell": {"DP under the rules": optimum, "ECMS": result(5.5, [4.5, 5.9, 7.0])}},
+                            "regret")
+    dp_row, ecms = t.rows
+    assert dp_row["gap_pct"] == 0.0 and dp_row["cycles_below_optimum"] == 0
+    assert ecms["gap_pct"] == pytest.approx(10.0) and ecms["gap_pct_cycle_mean"] == pytest.approx(100 * (5.6 / 5.1 - 1))
+    assert ecms["cycles_below_optimum"] == 1  # 5.9 < 6.0; the cycle without an optimum is not counted
+    assert ecms["short_dwell_share_pct"] == 25.0 and ecms["rules"] == "20 s dwell"
+    assert t.to_markdown().splitlines()[2].startswith("| rules | strategy | fuel l/100km (SOC-corrected, total/total) |")

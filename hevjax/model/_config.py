@@ -549,6 +549,18 @@ class EcmsSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class EcmsPredictiveSpec:
+    """ECMS with a look-ahead engine state (:class:`hevjax.PredictiveECMS`). ``s0`` None: as ECMS's auto."""
+
+    s0: float | None
+    kp: float  # per unit SOC
+    psi: float  # kg per engine event
+    lookahead_weight: float  # lambda, dimensionless: 0 is ECMS
+    horizon_s: float  # s, the look-ahead window
+    torques: int  # engine-torque candidates per step (plus engine off)
+
+
+@dataclasses.dataclass(frozen=True)
 class SdpSpec:
     """Stochastic dynamic programming (thesis 2.39-2.41): weights and grid of the map."""
 
@@ -584,6 +596,7 @@ class DriveabilitySpec:
 class StrategiesSpec:
     heuristic: HeuristicSpec
     ecms: EcmsSpec
+    ecms_predictive: EcmsPredictiveSpec
     sdp: SdpSpec
     driveability: DriveabilitySpec
     source: str
@@ -603,6 +616,14 @@ _STRATEGY_SCHEMA = {
         "equivalence_factor": ("s0", "auto", 1.0, "pos"),
         "kp": ("kp", "num", 1.0, "nonneg"),
         "psi_kg_per_event": ("psi", "num", 1.0, "nonneg"),
+        "torques": ("torques", "int", 1, "pos"),
+    }),
+    "ecms_predictive": (EcmsPredictiveSpec, {
+        "equivalence_factor": ("s0", "auto", 1.0, "pos"),
+        "kp": ("kp", "num", 1.0, "nonneg"),
+        "psi_kg_per_event": ("psi", "num", 1.0, "nonneg"),
+        "lookahead_weight": ("lookahead_weight", "num", 1.0, "nonneg"),
+        "horizon_s": ("horizon_s", "num", 1.0, "pos"),
         "torques": ("torques", "int", 1, "pos"),
     }),
     "sdp": (SdpSpec, {
@@ -632,6 +653,9 @@ _STRATEGY_SCHEMA = {
 }
 
 
+OPTIONAL_STRATEGY_SECTIONS = ("ecms_predictive",)  # missing from a config: the shipped section's values
+
+
 def default_strategies_path() -> pathlib.Path:
     """Path of the shipped strategy config (``hevjax/data/configs/strategies.yaml``)."""
     return data_path("configs", "strategies.yaml")
@@ -643,9 +667,14 @@ def load_strategy_config(source: str | pathlib.Path | Mapping[str, Any] | None =
     for k in raw:
         if k not in _STRATEGY_SCHEMA:
             raise ValueError(f"{k}: unknown section (value {raw[k]!r}); allowed: {', '.join(_STRATEGY_SCHEMA)}")
+    missing = [k for k in _STRATEGY_SCHEMA if k not in raw]
+    if any(k in OPTIONAL_STRATEGY_SECTIONS for k in missing):  # sections added later: the shipped values
+        shipped, _, _ = _read_source(None, default_strategies_path, "load_strategy_config")
+        raw = {**raw, **{k: shipped[k] for k in missing if k in OPTIONAL_STRATEGY_SECTIONS}}
     for k in _STRATEGY_SCHEMA:
         if k not in raw:
-            raise ValueError(f"{k}: missing section; the strategy config needs: {', '.join(_STRATEGY_SCHEMA)}")
+            raise ValueError(f"{k}: missing section; the strategy config needs: "
+                             f"{', '.join(k for k in _STRATEGY_SCHEMA if k not in OPTIONAL_STRATEGY_SECTIONS)}")
     sections = {k: _section(k, raw[k], None, _STRATEGY_SCHEMA) for k in _STRATEGY_SCHEMA}
     h = raw["heuristic"]
     if not h["soc_low"] < h["soc_high"]:

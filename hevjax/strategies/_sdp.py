@@ -331,12 +331,13 @@ class HybridSDP(AbstractMDP):
         return apply
 
 
-def build_sdp(params, model: DriverModel, grid: SDPGrid, *, n_torques: int = 21, alpha=10.0, beta=5e-4,
-              tables: StageTables | None = None) -> HybridSDP:
-    """Assemble the SDP (stage tables from the powertrain step, transitions from ``model``)."""
-    if tables is None:
-        tables = jax.jit(stage_tables, static_argnums=2)(params, grid, n_torques)
-    moving, launch, key_off = grid_transitions(model, grid)
+def driver_chain(params, grid: SDPGrid, moving, launch, key_off):
+    """The driver's (v, a) chain on the grid (:func:`grid_transitions`' ``moving``, ``launch``,
+    ``key_off``), with ``v_{k+1} = v_k + a_k dt`` split linearly between its two speed nodes.
+
+    Returns ``P (nv na, nv na)`` ((v, a) flattened, speed major; a standstill row sums to
+    ``1 - key_off``: the trip may end), the lower speed node ``idx (nv, na)`` of ``v_{k+1}``, the
+    weight of the upper one, and ``stopped (nv, na)`` (``v_{k+1} = 0``)."""
     dt = params.time_step
     v, a = grid.speed[:, None], grid.acceleration[None, :]
     v_next = jnp.clip(v + jnp.maximum(a, -v / dt) * dt, 0.0, grid.speed[-1])
@@ -353,6 +354,17 @@ def build_sdp(params, model: DriverModel, grid: SDPGrid, *, n_torques: int = 21,
     p_va = p_va.at[rows[:, None], cols0 + na].add(weight.reshape(-1, 1) * flat_moving)
     standstill_row = jnp.zeros(nv * na, moving.dtype).at[jnp.arange(na)].set((1 - key_off) * launch)
     p_va = jnp.where(stopped.reshape(-1, 1), standstill_row[None, :], p_va)
+    return p_va, idx, weight, stopped
+
+
+def build_sdp(params, model: DriverModel, grid: SDPGrid, *, n_torques: int = 21, alpha=10.0, beta=5e-4,
+              tables: StageTables | None = None) -> HybridSDP:
+    """Assemble the SDP (stage tables from the powertrain step, transitions from ``model``)."""
+    if tables is None:
+        tables = jax.jit(stage_tables, static_argnums=2)(params, grid, n_torques)
+    moving, launch, key_off = grid_transitions(model, grid)
+    p_va, idx, weight, stopped = driver_chain(params, grid, moving, launch, key_off)
+    nv, na = stopped.shape
     inverse = jnp.linalg.inv(jnp.eye(nv * na, dtype=moving.dtype) - p_va)
     f = jnp.asarray
     return HybridSDP(exogenous_chain=p_va, exogenous_inverse=inverse, tables=tables, soc_grid=grid.soc, soc_target=f(params.soc_target, grid.soc.dtype),

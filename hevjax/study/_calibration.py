@@ -21,6 +21,8 @@ ECMS_PSI_CAL = 5e-4  # kg per event: psi while k_p is calibrated
 ECMS_KPS_DWELL_EXTRA = (20.0, 30.0)  # k_p re-checked under the 20 s dwell: ECMS_KPS_FINE, then these
 DWELL_BETAS = (0.0, 1e-4, 5e-4, 1e-3, 1e-2)  # kg per event, with a minimum dwell (Figs. 4.9-4.14)
 DWELL_TIMES = (10.0, 20.0)  # s
+LOOKAHEAD_WEIGHTS = (0.125, 0.25, 0.5, 1.0)  # ecms-predictive's lambda under the 20 s dwell (0 is ECMS)
+PREDICTIVE_PSIS = (0.0, 1e-4, 5e-4, 1e-3)  # kg per event: ecms-predictive's psi under the 20 s dwell
 EVENT_LIMIT = 2.0  # engine events per minute (the study's driveability limit)
 MATCH_EVENTS_PER_MIN = 2.0  # Fig. 3.14: psi matched per cycle to this many events per minute
 

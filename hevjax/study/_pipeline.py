@@ -279,6 +279,39 @@ def _rule_jobs(st: Study, cal: StudyCalibration) -> dict:
     return jobs
 
 
+def _regret_jobs(st: Study, cal: StudyCalibration) -> dict:
+    """The regret table's runs: the DP under each rule set (one job each, the longest of the study:
+    submitted first) and ``ecms-predictive``'s calibration and runs (one job)."""
+    from . import _regret as regret
+
+    jobs = {label: st.submit(regret.constrained_optimum, st, rules, label) for label, rules in regret.regret_rules(st)}
+    jobs["ecms-predictive"] = st.submit(regret.predictive_phase, st, cal.ecms_s0, cal.dwell_ecms_kp)
+    return jobs
+
+
+def _regret_tables(st: Study, cal: StudyCalibration, rule_results: dict, jobs: dict) -> dict:
+    """``table_regret`` (the rule sets' SDP and ECMS are Tables 4.3 and 4.6's runs) and
+    ``table_predictive_sweep``."""
+    from . import _regret as regret
+
+    sweep_rows, best, predictive = st.result(jobs["ecms-predictive"])
+    by_key = {"20 s dwell": "4_3", "all four rules": "4_6"}
+    results = {}
+    for label, _ in regret.REGRET_RULES:
+        r_sdp, r_ecms = rule_results[by_key[label]]
+        results[label] = {"DP under the rules": st.result(jobs[label]), "SDP": r_sdp, "ECMS": r_ecms,
+                          "ecms-predictive": predictive[label]}
+    psi, weight = best["psi"], best["lookahead_weight"]
+    title = (f"Regret under the driveability rules: the constrained DP ({regret.REGRET_SOC_POINTS} SOC nodes) "
+             f"against SDP (beta {cal.dwell_sdp_beta:g}), ECMS (k_p {cal.dwell_ecms_kp:g}, psi "
+             f"{cal.dwell_ecms_psi:g}) and ecms-predictive (k_p {cal.dwell_ecms_kp:g}, psi {psi:g}, "
+             f"look-ahead weight {weight:g})")
+    return {"regret": regret.regret_table(results, title),
+            "predictive_sweep": tables.sweep_table(
+                "predictive_sweep", f"ecms-predictive under the 20 s dwell (k_p {cal.dwell_ecms_kp:g}): psi x "
+                "look-ahead weight", sweep_rows, regret.PREDICTIVE_SWEEP_SETTINGS)}
+
+
 def _trajectory_jobs(st: Study, cal: StudyCalibration):
     """The figures' simulations: four strategies on the longest cycle (Figs. 3.18, 3.20, 4.15), and
     SDP and ECMS on every cycle under the dwell rule with and without the noise rules (4.17-4.20)."""
@@ -417,9 +450,11 @@ def _calibrate(st: Study):
     return cal, found
 
 
-def reproduce(out_dir, *, progress=print) -> dict:
+def reproduce(out_dir, *, progress=print, regret: bool = False) -> dict:
     """Run the study; returns the tables (rows), the calibration and the wall time (also written
-    under ``out_dir``: ``table_*.json|md``, ``calibration.json``, ``figures/*.png``)."""
+    under ``out_dir``: ``table_*.json|md``, ``calibration.json``, ``figures/*.png``). ``regret``:
+    also ``table_regret`` and ``table_predictive_sweep`` (:mod:`hevjax.study._regret`: the DP under
+    the driveability rules on every cycle, the longest phase by far)."""
     fig_dir = os.path.join(out_dir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
     st = Study(progress)
@@ -431,9 +466,14 @@ def reproduce(out_dir, *, progress=print) -> dict:
            f"psi = {cal.dwell_ecms_psi:g}")
     # eight independent runs (SDP and ECMS under each set of rules) and the figures' trajectories, two at a time
     st.log("tables 4.3-4.6 (" + "; ".join(title for _, title, _ in RULE_STEPS) + ") and the figures' trajectories ...")
+    regret_jobs = _regret_jobs(st, cal) if regret else None
     rule_jobs = _rule_jobs(st, cal)
     trajectory_jobs = _trajectory_jobs(st, cal)
-    out.update(_rule_tables(f["res"], cal, {key: tuple(st.result(j) for j in jobs) for key, jobs in rule_jobs.items()}))
+    rule_results = {key: tuple(st.result(j) for j in jobs) for key, jobs in rule_jobs.items()}
+    out.update(_rule_tables(f["res"], cal, rule_results))
+    if regret:
+        st.log("the regret table (the optimum under the rules, ecms-predictive) ...")
+        out.update(_regret_tables(st, cal, rule_results, regret_jobs))
     tables.write_tables(out_dir, out)
     write_json(os.path.join(out_dir, "calibration.json"), cal.to_json())
     st.log("figures ...")

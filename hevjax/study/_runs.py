@@ -97,6 +97,22 @@ def _ecms(params, cycles, strategy_config, progress):
                              kp=e.kp, psi_kg_per_event=e.psi)
 
 
+def _ecms_predictive(params, cycles, strategy_config, progress):
+    from .._derived import cached_lookahead_table
+    from ..model._config import load_strategy_config
+    from ..strategies._ecms_predictive import PredictiveECMS
+
+    e = load_strategy_config(strategy_config).ecms_predictive
+    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params)[0]
+    table, path, cached = cached_lookahead_table(params, horizon_s=e.horizon_s)
+    f = jnp.asarray
+    ctrl = PredictiveECMS(s0=f(s0), kp=f(e.kp), psi=f(e.psi), lookahead_weight=f(e.lookahead_weight), table=table,
+                          n_torques=e.torques)
+    return ctrl, False, dict(s0=s0, s0_source="auto: mean PMP factor, reference cycles" if e.s0 is None else "config",
+                             kp=e.kp, psi_kg_per_event=e.psi, lookahead_weight=e.lookahead_weight,
+                             horizon_s=e.horizon_s, lookahead_table=path, lookahead_cached=cached)
+
+
 def _sdp(params, cycles, strategy_config, progress, sdp_map=None):
     from ..model._config import load_strategy_config
     from ..strategies._sdp import SDP, cached_sdp_map, load_sdp_map
@@ -128,6 +144,7 @@ def _sdp_mlp(params, cycles, strategy_config, progress):
 _BUILDERS = {
     "thermal": lambda params, cycles, cfg, progress: (Thermal(), False, {}),
     "ecms": _ecms,
+    "ecms-predictive": _ecms_predictive,
     "heuristic": lambda params, cycles, cfg, progress: (Heuristic.from_config(cfg), False, {}),
     "pmp": _pmp,
     "dp": _dp,
@@ -164,7 +181,7 @@ def build_strategy(name: str, params, cycles, strategy_config=None, progress=Non
     return ctrl, per_cycle, info
 
 
-ONLINE = ("heuristic", "ecms", "sdp", "sdp-mlp")  # the strategies the driveability rules apply to
+ONLINE = ("heuristic", "ecms", "ecms-predictive", "sdp", "sdp-mlp")  # the strategies the driveability rules apply to
 
 
 def _nan_to_none(x):

@@ -14,6 +14,14 @@ ecms:                              # adaptive ECMS, thesis 2.34-2.38: s_k = s0 -
   psi_kg_per_event: 0.0            # engine-event cost; 0 = unconstrained ECMS
   torques: 41                      # engine-torque candidates per step (plus engine off)
 
+ecms_predictive:                   # ECMS deciding the engine state by a look-ahead over the dwell window
+  equivalence_factor: auto         # s0, as ecms (docs/driveability.md: "ECMS that looks ahead")
+  kp: 8.0                          # per unit SOC: ECMS's k_p under the 20 s dwell (Table 4.3)
+  psi_kg_per_event: 0.0001         # engine-event cost
+  lookahead_weight: 0.25           # weight of the expected cost over the window; 0 = ECMS
+  horizon_s: 20.0                  # the look-ahead window: the minimum dwell time
+  torques: 41                      # engine-torque candidates per step (plus engine off)
+
 sdp:                               # stochastic dynamic programming, thesis 2.39-2.41 (hevjax sdp solve)
   alpha_kg: 10.0                   # terminal cost alpha (x - 0.50)^2 at key-off, kg per unit SOC^2
   beta_kg_per_event: 0.0005        # engine-event cost in the stage cost
