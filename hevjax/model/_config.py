@@ -602,6 +602,11 @@ class StrategiesSpec:
     source: str
 
 
+_ECMS_KEYS = {  # shared by ecms and ecms_predictive
+    "equivalence_factor": ("s0", "auto", 1.0, "pos"),
+    "kp": ("kp", "num", 1.0, "nonneg"),
+    "psi_kg_per_event": ("psi", "num", 1.0, "nonneg"),
+}
 _STRATEGY_SCHEMA = {
     "heuristic": (HeuristicSpec, {
         "soc_low": ("soc_low", "num", 1.0, "unit"),
@@ -612,16 +617,9 @@ _STRATEGY_SCHEMA = {
         "battery_discharge_power_max_kw": ("discharge_power_max", "num", 1e3, "pos"),
         "candidates": ("candidates", "int", 1, "pos"),
     }),
-    "ecms": (EcmsSpec, {
-        "equivalence_factor": ("s0", "auto", 1.0, "pos"),
-        "kp": ("kp", "num", 1.0, "nonneg"),
-        "psi_kg_per_event": ("psi", "num", 1.0, "nonneg"),
-        "torques": ("torques", "int", 1, "pos"),
-    }),
+    "ecms": (EcmsSpec, {**_ECMS_KEYS, "torques": ("torques", "int", 1, "pos")}),
     "ecms_predictive": (EcmsPredictiveSpec, {
-        "equivalence_factor": ("s0", "auto", 1.0, "pos"),
-        "kp": ("kp", "num", 1.0, "nonneg"),
-        "psi_kg_per_event": ("psi", "num", 1.0, "nonneg"),
+        **_ECMS_KEYS,
         "lookahead_weight": ("lookahead_weight", "num", 1.0, "nonneg"),
         "horizon_s": ("horizon_s", "num", 1.0, "pos"),
         "torques": ("torques", "int", 1, "pos"),
