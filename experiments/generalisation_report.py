@@ -39,11 +39,9 @@ URBAN_MEAN_KMH = 20.0
 
 
 def fresh_random(seed: int, n: int):
-    from hevjax.cycles._generate import RANDOM100_MIX, generate_cycles, random100_criteria
-
-    mix = RANDOM100_MIX if n == 100 else None
-    cycles, _ = generate_cycles(hevjax.reference_driver_model(), n if mix is None else None, seed=seed, mix=mix,
-                                prefix=f"seed{seed}", criteria=random100_criteria())
+    mix = hevjax.RANDOM100_MIX if n == 100 else None
+    cycles, _ = hevjax.generate_cycles(hevjax.reference_driver_model(), n if mix is None else None, seed=seed,
+                                       mix=mix, prefix=f"seed{seed}", criteria=hevjax.random100_criteria())
     return cycles
 
 
@@ -52,10 +50,8 @@ def slow_urban(seed: int, n: int):
     random100 criteria), chained in their order into drives of at least URBAN_MIN_S (a stop
     between them, as at a key-off and restart); only drives with a mean speed below
     URBAN_MEAN_KMH are kept. The chain alone rarely drives 40 minutes before its key-off."""
-    from hevjax.cycles._generate import generate_cycles, random100_criteria
-
-    pieces, _ = generate_cycles(hevjax.reference_driver_model(), seed=seed, mix={"urban": 12 * n},
-                                prefix=f"urban{seed}", criteria=random100_criteria())
+    pieces, _ = hevjax.generate_cycles(hevjax.reference_driver_model(), seed=seed, mix={"urban": 12 * n},
+                                       prefix=f"urban{seed}", criteria=hevjax.random100_criteria())
     out, speed, dt = [], [], pieces[0].time_step
     for c in pieces:
         speed.append(np.asarray(c.speed) if not speed else np.asarray(c.speed)[1:])  # both end and start at rest
@@ -71,10 +67,8 @@ def slow_urban(seed: int, n: int):
 
 
 def judge(params, name, cycles, strategy_config=None):
-    from hevjax.study._runs import build_strategy, run_strategy
-
-    ctrl, per_cycle, info = build_strategy(name, params, cycles, strategy_config)
-    r = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
+    ctrl, per_cycle, info = hevjax.build_strategy(name, params, cycles, strategy_config)
+    r = hevjax.run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle, info=info)
     lo, hi = float(params.battery.soc_min), float(params.battery.soc_max)
     failing = [c for c, row in r["per_cycle"].items()
                if not (row["soc_min"] > lo + SOC_MARGIN and row["soc_max"] < hi - SOC_MARGIN
@@ -118,9 +112,7 @@ def main():
                   wall_s=time.perf_counter() - t0, rows=rows,
                   sets={k: [c.name for c in v] for k, v in sets.items()})
     if args.out:
-        from hevjax._io import write_json
-
-        write_json(args.out, report)
+        hevjax.write_json(args.out, report)
     print(f"\n{time.perf_counter() - t0:.0f} s")
 
 
