@@ -27,6 +27,7 @@ SMOKE = {
     "dp_examples.py": ["--smoke"],
     "dwell_dp_report.py": ["--smoke", "--out", "{tmp}/dwell.json"],
     "ecms_report.py": ["--smoke", "--out", "{tmp}"],
+    "generalisation_report.py": ["--smoke", "--out", "{tmp}/generalisation.json"],
     "results_tables.py": [str(ROOT / "docs" / "study")],
     "sdp_mlp_report.py": ["--smoke", "--out", "{tmp}/mlp.json"],
     "sdp_report.py": ["--smoke", "--out", "{tmp}"],
