@@ -18,7 +18,7 @@ ecms_predictive:                   # ECMS deciding the engine state by a look-ah
   equivalence_factor: auto         # s0, as ecms (docs/driveability.md: "ECMS that looks ahead")
   kp: 8.0                          # per unit SOC: ECMS's k_p under the 20 s dwell (Table 4.3)
   psi_kg_per_event: 0.0001         # engine-event cost
-  lookahead_weight: 0.25           # weight of the expected cost over the window; 0 = ECMS
+  lookahead_weight: 0.125          # weight of the expected cost over the window; 0 = ECMS (calibrated: docs/results.md)
   horizon_s: 20.0                  # the look-ahead window: the minimum dwell time
   torques: 41                      # engine-torque candidates per step (plus engine off)
 

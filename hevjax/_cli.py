@@ -340,10 +340,13 @@ def _reproduce(args) -> int:
     log(f"hevjax reproduce: the study on random100 -> {args.out} (about 9 minutes on 2 cores"
         + ("; the regret table about 45 more)" if args.regret else ")"))
     out = reproduce(args.out, progress=log, regret=args.regret)
-    lines = [f"table {key.replace('_', '.')}: " + "; ".join(
-        f"{r['strategy']} {r['fuel_l_per_100km']:.3f} ({r['fuel_l_per_100km_cycle_mean']:.3f})" for r in fuel)
-        for key, fuel in ((k, [r for r in rows if "fuel_l_per_100km" in r]) for k, rows in out["tables"].items())
-        if fuel]
+    def row(r):  # a strategy's two averages ("-": undefined, e.g. an optimum with an infeasible cycle)
+        name = f"{r['rules']}: {r['strategy']}" if "rules" in r else r["strategy"]
+        return f"{name} {_num(r['fuel_l_per_100km'], 0, 3)} ({_num(r['fuel_l_per_100km_cycle_mean'], 0, 3)})"
+
+    lines = [f"table {key.replace('_', '.')}: " + "; ".join(row(r) for r in fuel)
+             for key, fuel in ((k, [r for r in rows if "strategy" in r and "fuel_l_per_100km_cycle_mean" in r])
+                               for k, rows in out["tables"].items()) if fuel]
     _emit(args, out, "SOC-corrected l/100 km, total fuel / total distance (mean of per-cycle figures)", *lines)
     return 0
 
