@@ -9,6 +9,7 @@ from .solvers._dp import (
     DPSolution,
     LevelSet,
     Penalty,
+    Prefer,
     SplitModel,
     Strict,
     UniformGrid,
@@ -20,5 +21,5 @@ from .solvers._dp import (
     product_grid,
 )
 
-__all__ = ["AbstractBoundary", "DPResult", "DPSolution", "LevelSet", "Penalty", "SplitModel", "Strict", "UniformGrid",
+__all__ = ["AbstractBoundary", "DPResult", "DPSolution", "LevelSet", "Penalty", "Prefer", "SplitModel", "Strict", "UniformGrid",
            "boundary_method", "dp_backward", "dp_forward", "dp_solve", "interpolate_cost", "product_grid"]

@@ -118,6 +118,64 @@ def _solve_1d(w, bad, x0, goal, method, store):
                        (goal[None], goal[None]), x0, boundary=method, store=store)
 
 
+# --- a rule that gives way (dp.Prefer): brute force applies the rule per state -------------------
+
+
+def _model_give_way(x, u, exo):
+    w, rule = exo  # rule[k, x]: 0 free, 1 hold the state (u = 0), 2 move up (u = +1)
+    cost = (u[0] - 0.3 * w) ** 2 + 0.1 * w * x[0]
+    nxt = x + u
+    feasible = (nxt[0] >= 0) & (nxt[0] <= 4) & ~((nxt[0] == 2) & (w > 2))
+    r = rule[jnp.clip(x[0].astype(int), 0, 4)]
+    preferred = feasible & ((r == 0) | ((r == 1) & (u[0] == 0)) | ((r == 2) & (u[0] == 1)))
+    return nxt, cost, dp.Prefer(preferred=preferred, feasible=feasible)
+
+
+@functools.partial(jax.jit, static_argnames=("method", "store", "memory_mb"))
+def _solve_give_way(w, rule, x0, goal, method, store, memory_mb=16.0):
+    return dp.dp_solve(_model_give_way, (jnp.arange(5.0),), jnp.array([[-1.0], [0.0], [1.0]]), (w, rule),
+                       (goal[None], goal[None]), x0, boundary=method, store=store, memory_mb=memory_mb)
+
+
+@pytest.mark.parametrize("store", ["cost_to_go", "policy"])
+@pytest.mark.parametrize("method", METHODS)
+@settings(max_examples=15, deadline=None)
+@given(n=st.integers(1, 5), weights=st.lists(st.floats(-3, 3), min_size=5, max_size=5), x0=st.integers(0, 4),
+       goal=st.integers(0, 4), rules=st.lists(st.lists(st.integers(0, 2), min_size=5, max_size=5), min_size=5,
+                                              max_size=5))
+def test_prefer_gives_way_as_brute_force_does(method, store, n, weights, x0, goal, rules):
+    """At each state the controls the rule prefers, if any is feasible, else every feasible one."""
+    controls = np.array([-1.0, 0.0, 1.0])
+    rule = np.asarray(rules)
+
+    def feasible(x, u, k):
+        return 0 <= x + u <= 4 and not (x + u == 2 and weights[k] > 2)
+
+    def preferred(x, u, k):
+        r = rule[k, int(x)]
+        return feasible(x, u, k) and (r == 0 or (r == 1 and u == 0) or (r == 2 and u == 1))
+
+    def step(x, j, k):
+        u = controls[j]
+        cost = (u - 0.3 * weights[k]) ** 2 + 0.1 * weights[k] * x
+        gives_way = not any(preferred(x, v, k) for v in controls)
+        return x + u, cost, feasible(x, u, k) if gives_way else preferred(x, u, k)
+
+    sol = _solve_give_way(jnp.asarray(weights[:n]), jnp.asarray(rule[:n]), jnp.asarray([float(x0)]),
+                          jnp.asarray(float(goal)), method, store)
+    expected = _enumerate(step, float(x0), 3, n, lambda x: x == goal)
+    if np.isinf(expected):
+        assert not bool(sol.feasible) and np.isinf(float(sol.total_cost))
+    else:
+        assert bool(sol.feasible)
+        assert float(sol.total_cost) == pytest.approx(expected, abs=1e-9)
+    # controls in chunks of one: the rule's "any preferred" still sees every control
+    chunked = _solve_give_way(jnp.asarray(weights[:n]), jnp.asarray(rule[:n]), jnp.asarray([float(x0)]),
+                              jnp.asarray(float(goal)), method, store, memory_mb=1e-6)
+    np.testing.assert_array_equal(np.asarray(chunked.controls), np.asarray(sol.controls))
+    assert float(chunked.total_cost) == float(sol.total_cost) or np.isinf(expected)
+
+
 # --- the level set on sub-cell moves and tight windows ---------------------------------------
 
 FINE = 10  # the exact problem lives on a lattice 10x finer than the DP's grid

@@ -148,5 +148,6 @@ def test_regret_rows_take_the_gap_to_the_optimum_and_count_cycles_below_it():
     assert dp_row["gap_pct"] == 0.0 and dp_row["cycles_below_optimum"] == 0
     assert ecms["gap_pct"] == pytest.approx(10.0) and ecms["gap_pct_cycle_mean"] == pytest.approx(100 * (5.6 / 5.1 - 1))
     assert ecms["cycles_below_optimum"] == 1  # 5.9 < 6.0; the cycle without an optimum is not counted
+    assert ecms["cycles_without_optimum"] == dp_row["cycles_without_optimum"] == 1
     assert ecms["short_dwell_share_pct"] == 25.0 and ecms["rules"] == "20 s dwell"
     assert t.to_markdown().splitlines()[2].startswith("| rules | strategy | fuel l/100km (SOC-corrected, total/total) |")

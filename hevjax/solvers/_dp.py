@@ -283,6 +283,33 @@ class SplitModel(eqx.Module):
         return self.state_part(state, control, self.control_part(control, exogenous_k), exogenous_k)
 
 
+class Prefer(eqx.Module):
+    """A model's ``feasible`` with a fallback, for rules that give way: at a state, the controls
+    with ``preferred`` (and a finite cost) if there is any, else those with ``feasible``.
+    ``preferred`` should imply ``feasible``. Return it as the third output of ``model``."""
+
+    preferred: Bool[Array, ""]
+    feasible: Bool[Array, ""]
+
+
+def _tiers(ok, cost):
+    """``(preferred, feasible)`` of a model's feasibility output (the same twice when plain)."""
+    if isinstance(ok, Prefer):
+        feasible = jnp.asarray(ok.feasible, bool) & jnp.isfinite(cost)
+        return jnp.asarray(ok.preferred, bool) & feasible, feasible
+    ok = jnp.asarray(ok, bool) & jnp.isfinite(cost)
+    return ok, ok
+
+
+def _give_way(preferred, feasible, any_preferred=None):
+    """The feasible set over the last (control) axis: ``preferred`` where any control is
+    (``feasible`` is ``preferred`` itself for a plain model: nothing to do)."""
+    if feasible is preferred:
+        return feasible
+    any_preferred = jnp.any(preferred, axis=-1) if any_preferred is None else any_preferred
+    return jnp.where(any_preferred[..., None], preferred, feasible)
+
+
 class _Problem(eqx.Module):
     model: Callable = eqx.field(static=True)
     grids: tuple
@@ -311,24 +338,42 @@ class _Problem(eqx.Module):
             return self.model.state_part(x, u, m, exo)
         return self.model(x, u, exo)
 
-    def transitions(self, exo, inter, controls, states):
+    def tiered(self, exo, inter) -> bool:
+        """Whether the model's feasibility is a :class:`Prefer` (static, from its output's type)."""
+        m = jax.tree_util.tree_map(lambda a: a[0], inter)
+        out = jax.eval_shape(lambda: self.evaluate(self.states[0], self.controls[0], m, exo))
+        return isinstance(out[2], Prefer)
+
+    def preferred_any(self, exo, inter, controls, states, mask):
+        """Per state: whether any of ``controls`` where ``mask`` is preferred (:class:`Prefer`)."""
+        def one(x, u, m):
+            nxt, cost, ok = self.evaluate(x, u, m, exo)
+            return _tiers(ok, cost)[0]
+
+        pref = jax.vmap(lambda x: jax.vmap(lambda u, m: one(x, u, m))(controls, inter))(states)
+        return jnp.any(pref & mask[None, :], axis=-1)
+
+    def transitions(self, exo, inter, controls, states, any_preferred=None):
         """Per (state, control): cell indices and weights per dimension, stage cost, feasibility
         (on the grid unless the boundary extrapolates), and for the level set the distance off
-        the grid."""
+        the grid. A :class:`Prefer` feasibility gives way per state, over ``controls`` unless
+        ``any_preferred`` (per state) says whether any control is preferred."""
         extrapolate = isinstance(self.boundary, Penalty) and not self.boundary.enforce_state_grid
         level = isinstance(self.boundary, LevelSet)
 
         def one(x, u, m):
             nxt, cost, ok = self.evaluate(x, u, m, exo)
             cells, weights, off = _brackets(jnp.asarray(nxt, x.dtype), self.grids, extrapolate)
-            ok = jnp.asarray(ok, bool) & jnp.isfinite(cost)
-            if level:
-                return cells, weights, jnp.asarray(cost, x.dtype), ok, off
-            if not extrapolate:
-                ok = ok & (off <= 0)
-            return cells, weights, jnp.asarray(cost, x.dtype), ok
+            return cells, weights, jnp.asarray(cost, x.dtype), _tiers(ok, cost), off
 
-        return jax.vmap(lambda x: jax.vmap(lambda u, m: one(x, u, m))(controls, inter))(states)
+        cells, weights, cost, (preferred, feasible), off = jax.vmap(
+            lambda x: jax.vmap(lambda u, m: one(x, u, m))(controls, inter))(states)
+        ok = _give_way(preferred, feasible if self.tiered(exo, inter) else preferred, any_preferred)
+        if level:
+            return cells, weights, cost, ok, off
+        if not extrapolate:
+            ok = ok & (off <= 0)
+        return cells, weights, cost, ok
 
 
 def _level_value(nodes, w, ok, off):
@@ -493,10 +538,18 @@ def _reduce_chunked(problem: _Problem, exo, inter, j_next, i_next, chunk, n_chun
         return a.reshape((n_chunks, chunk) + a.shape[1:])
 
     real = (jnp.arange(n_chunks * chunk) < n_controls).reshape(n_chunks, chunk)
+    controls, inter_c = chunked(problem.controls), jax.tree_util.tree_map(chunked, inter)
+    any_preferred = None
+    if problem.tiered(exo, inter):  # whether the rule gives way at a state needs every chunk first
+        def preferred(acc, inp):
+            c, m, mask = inp
+            return acc | problem.preferred_any(exo, m, c, problem.states, mask), None
+
+        any_preferred, _ = jax.lax.scan(preferred, jnp.zeros(n_states, bool), (controls, inter_c, real))
 
     def body(acc, inp):
         c, m, mask, k = inp
-        tr = problem.transitions(exo, m, c, problem.states)
+        tr = problem.transitions(exo, m, c, problem.states, any_preferred)
         tr = tr[:3] + (tr[3] & mask[None, :],) + tr[4:]
         r = _reduce(b, tr, j_next, i_next, problem.tie, problem.shape)
         return _merge(b, acc, r, k * chunk, problem.tie), None
@@ -504,8 +557,7 @@ def _reduce_chunked(problem: _Problem, exo, inter, j_next, i_next, chunk, n_chun
     inf = jnp.full(n_states, jnp.inf)
     first = jnp.zeros(n_states, jnp.int32)  # where no chunk has a finite value: control 0, as argmin over all
     init = (inf, first, inf) if isinstance(b, LevelSet) else (inf, first)
-    red, _ = jax.lax.scan(body, init, (chunked(problem.controls), jax.tree_util.tree_map(chunked, inter),
-                                       real, jnp.arange(n_chunks, dtype=jnp.int32)))
+    red, _ = jax.lax.scan(body, init, (controls, inter_c, real, jnp.arange(n_chunks, dtype=jnp.int32)))
     return red
 
 
@@ -557,11 +609,11 @@ def _forward(problem: _Problem, exogenous, valid, x0, target, terminal_cost, j_a
             nxt, cost, ok = problem.evaluate(x, u, m, exo)
             nxt = jnp.asarray(nxt, x.dtype)
             idx, w, off = _corners(nxt, grids, extrapolate)
-            ok = jnp.asarray(ok, bool) & jnp.isfinite(cost)
-            on_grid = ok if extrapolate else ok & (off <= 0)
-            return nxt, jnp.asarray(cost, x.dtype), ok, off, idx, w, on_grid
+            return nxt, jnp.asarray(cost, x.dtype), _tiers(ok, cost), off, idx, w
 
-        nxt, cost, ok, off, idx, w, on_grid = jax.vmap(one)(problem.controls, inter)
+        nxt, cost, (preferred, feasible), off, idx, w = jax.vmap(one)(problem.controls, inter)
+        ok = _give_way(preferred, feasible if problem.tiered(exo, inter) else preferred)
+        on_grid = ok if extrapolate else ok & (off <= 0)
         outside = off > 0
         if pol is not None:
             near = [jnp.argmin(jnp.abs(nodes[k] - x[k])) for k in range(len(grids))]

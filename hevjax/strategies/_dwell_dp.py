@@ -14,8 +14,10 @@ value is always a node, so its interpolation is exact. Built on the generic solv
 (:func:`hevjax.dp.dp_solve`, level-set boundary): the step is :func:`hevjax.drive_stage` per
 control and :func:`hevjax.battery_stage` per node, as in the unconstrained vehicle DP. The
 controls are replayed through the rule (``with_driveability(Replay(choice), rules)``), so
-the rule, not the DP, has the last word; where the rule would give way (no admissible control
-within its constraint), the DP has no control: it never counts on the rule giving way.
+the rule, not the DP, has the last word. Where the rules would give way (no admissible control
+within their constraint), the DP may take any admissible control, as the rules let an on-line
+strategy do (:class:`hevjax.dp.Prefer`), so its optimum is a lower bound for every strategy
+under the same rules; ``give_way=False`` solves the stricter problem without it.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import jax.numpy as jnp
 from .._programs import cached_program
 from .._results import DPSolution
 from ..model._powertrain import Control, PowertrainState, battery_stage, candidate_count, drive_stage, engine_candidates
-from ..solvers._dp import SplitModel, UniformGrid, dp_solve
+from ..solvers._dp import Prefer, SplitModel, UniformGrid, dp_solve
 from ._control import Thermal, admissible, demand_impossible
 from ._driveability import DecelerationRule, HighSpeedRule
 from ._vehicle_dp import choices_array, dp_controls, solve_in_chunks, solve_on_soc_grids
@@ -58,13 +60,16 @@ def dwell_rules(spec=None):
     return found
 
 
-def dwell_dp_model(params, rules: dict, n_torques: int, n_hold: int) -> SplitModel:
+def dwell_dp_model(params, rules: dict, n_torques: int, n_hold: int, give_way: bool = True) -> SplitModel:
     """The generic DP's model of the vehicle under ``rules`` (:func:`dwell_rules`): state
     ``(SOC, mode)`` (module docstring), control the candidate index of
     :func:`hevjax.engine_candidates`, stage cost the fuel (kg). Infeasible: an inadmissible
     candidate, or one the rules do not allow (their constraints combined as
-    :func:`hevjax.with_driveability` nests them: the outer wins). The exogenous input of a step
-    is :func:`dwell_exogenous`'s."""
+    :func:`hevjax.with_driveability` nests them: the outer wins). ``give_way`` (static): where
+    the rules allow no admissible candidate at a state, every admissible one is feasible, as
+    the rules give way for an on-line strategy (a :class:`hevjax.dp.Prefer`); ``False``: the
+    stricter problem, no control there. The exogenous input of a step is
+    :func:`dwell_exogenous`'s."""
     dwell = rules["MinimumDwell"]
     noise = rules.get("NoiseRules")
 
@@ -95,12 +100,13 @@ def dwell_dp_model(params, rules: dict, n_torques: int, n_hold: int) -> SplitMod
         held = mode - n_hold * engine_on + 1  # steps in the present engine state, capped at n_hold
         allowed = constraint(PowertrainState(soc=soc, engine_on=engine_on), held, exogenous)
         r = battery_stage(params, soc, point)
-        ok = admissible(r.status, u[0] == n_torques, impossible) & allowed.allows(control.engine_on,
-                                                                                 control.engine_torque)
+        ok = admissible(r.status, u[0] == n_torques, impossible)
+        preferred = ok & allowed.allows(control.engine_on, control.engine_torque)
         event = point.engine_on != engine_on
         held_next = jnp.where(event, 1, jnp.minimum(held + 1, n_hold))
         mode_next = n_hold * point.engine_on + held_next - 1
-        return jnp.stack([r.soc, mode_next.astype(x.dtype)]), r.fuel, ok
+        return (jnp.stack([r.soc, mode_next.astype(x.dtype)]), r.fuel,
+                Prefer(preferred=preferred, feasible=ok) if give_way else preferred)
 
     return SplitModel(control_part, state_part)
 
@@ -131,10 +137,10 @@ def dwell_exogenous(params, rules: dict, demand) -> dict:
 
 @cached_program
 def _dwell_dp_batch(params, rules, speed, slope, n_steps, soc_grid, n_torques, n_hold, soc_tolerance, boundary,
-                    memory_mb):
+                    memory_mb, give_way):
     from ..model._powertrain import cycle_demand
 
-    model = dwell_dp_model(params, rules, n_torques, n_hold)
+    model = dwell_dp_model(params, rules, n_torques, n_hold, give_way)
     eps = 1e-9  # grid nodes on the edge of the window belong to it
     dtype = params.soc_initial.dtype
     grids = (soc_grid, UniformGrid(jnp.zeros((), dtype), jnp.asarray(2 * n_hold - 1, dtype), 2 * n_hold))
@@ -155,7 +161,7 @@ def _dwell_dp_batch(params, rules, speed, slope, n_steps, soc_grid, n_torques, n
 def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 201, n_torques: int = 41,
                           soc_tolerance: float | None = None, bucket_steps: int = 1200, chunk: int = 4,
                           refine_infeasible: bool = True, boundary="level_set", memory_mb: float = 2048.0,
-                          progress=None) -> DPSolution:
+                          give_way: bool = True, progress=None) -> DPSolution:
     """The fuel-optimal control of each cycle under the driveability rules of ``rules`` (a
     :class:`~hevjax._config.DriveabilitySpec`, default the shipped config's): the minimum dwell
     time always (``minimum_dwell_s``, with its overrides), and the noise, high-speed and
@@ -164,8 +170,11 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 201,
 
     ``n_soc`` SOC nodes over the window (coarser than the unconstrained DP's default: the state
     has ``2 D`` times as many nodes; docs/driveability.md shows the fuel against ``n_soc``);
-    the final SOC within ``soc_target +- soc_tolerance`` (default one cell). Replay the
-    controls with ``with_driveability(Replay(choice), rules)``."""
+    the final SOC within ``soc_target +- soc_tolerance`` (default one cell). ``give_way``: where
+    the rules allow no admissible control, any admissible one, as the rules treat an on-line
+    strategy (so the optimum bounds every strategy under them); ``False``: no control there (a
+    stricter problem, which may have no feasible path). Replay the controls with
+    ``with_driveability(Replay(choice), rules)``."""
     from .._limits import check_memory, dp_memory_bytes
 
     chain = dwell_rules(rules)
@@ -184,7 +193,7 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 201,
 
         def solve(speed, slope, n_steps, memory_per_cycle):
             return _dwell_dp_batch(params, chain, speed, slope, n_steps, soc_grid, n_torques, n_hold,
-                                   jnp.asarray(tolerance), method, memory_per_cycle)
+                                   jnp.asarray(tolerance), method, memory_per_cycle, give_way)
 
         solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, progress)
 

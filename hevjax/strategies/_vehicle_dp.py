@@ -29,7 +29,7 @@ from ..model._powertrain import (
     engine_candidates,
 )
 from ..solvers._dp import SplitModel, Strict, UniformGrid, boundary_method, dp_solve
-from ._control import AbstractController, admissible, demand_impossible, enforce
+from ._control import AbstractController, admissible, constrained_minimum, demand_impossible
 
 
 class Replay(AbstractController):
@@ -42,10 +42,20 @@ class Replay(AbstractController):
         return jnp.zeros((), jnp.int32)
 
     def step_constrained(self, params, state, k, demand, constraint):
-        controls = engine_candidates(params, demand, self.n_torques)
+        """The candidate of the sequence; under a constraint, the candidate nearest to it among
+        those the constraint allows, as :func:`~hevjax._control.constrained_minimum` chooses (so
+        where the rule gives way, the sequence's own admissible candidate)."""
         i = jnp.clip(self.choice[k], 0, candidate_count(self.n_torques) - 1)
-        control = Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i])
-        return enforce(params, state, demand, control, constraint), k + 1
+        if constraint is None:
+            controls = engine_candidates(params, demand, self.n_torques)
+            return Control(engine_on=controls.engine_on[i], engine_torque=controls.engine_torque[i]), k + 1
+
+        def distance(r, c):
+            own = jnp.arange(c.engine_on.shape[0]) == i
+            return jnp.where(own, 0.0, 1.0 + jnp.abs(c.engine_torque - c.engine_torque[i])
+                             + 1e6 * (c.engine_on != c.engine_on[i]))
+
+        return constrained_minimum(params, state, demand, self.n_torques, distance, constraint), k + 1
 
 
 def vehicle_dp_model(params, n_torques, event_cost=None):

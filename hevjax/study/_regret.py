@@ -28,6 +28,7 @@ REGRET_COLUMNS = (("rules", "rules"), ("strategy", "strategy"),
                   ("gap to the constrained optimum % (total/total)", "gap_pct"),
                   ("gap % (mean of cycles)", "gap_pct_cycle_mean"),
                   ("cycles below the optimum", "cycles_below_optimum"),
+                  ("cycles without a feasible optimum", "cycles_without_optimum"),
                   ("final SOC min %", "final_soc_min_pct"), ("SOC min %", "soc_min_pct"))
 
 
@@ -88,11 +89,12 @@ def _gap(value, optimum):
 
 def regret_row(label, name, r, optimum) -> dict:
     """One row: ``r`` (a result) against ``optimum`` (the constrained DP's result)."""
-    below = None
+    below = missing = None
     if optimum is not None:
-        below = 0
+        below = missing = 0
         for cycle, row in r["per_cycle"].items():
             o = optimum["per_cycle"][cycle].get(CORRECTED)
+            missing += o is None
             if o is not None and row.get(CORRECTED) is not None and row[CORRECTED] < o - 1e-9:
                 below += 1
     return dict(rules=label, strategy=name, fuel_l_per_100km=r[CORRECTED],
@@ -101,7 +103,7 @@ def regret_row(label, name, r, optimum) -> dict:
                 short_dwell_share_pct=100 * r["short_dwell_share"],
                 gap_pct=_gap(r[CORRECTED], None if optimum is None else optimum[CORRECTED]),
                 gap_pct_cycle_mean=_gap(r[CORRECTED_MEAN], None if optimum is None else optimum[CORRECTED_MEAN]),
-                cycles_below_optimum=below, final_soc_min_pct=100 * r["final_soc_min"], soc_min_pct=100 * r["soc_min"],
+                cycles_below_optimum=below, cycles_without_optimum=missing, final_soc_min_pct=100 * r["final_soc_min"], soc_min_pct=100 * r["soc_min"],
                 feasible=r["feasible"])
 
 
