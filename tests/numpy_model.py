@@ -140,11 +140,12 @@ def optimal_line(model, n=256):
 def heuristic_cycle(model, h, speed, soc0=0.5, line=None):
     """Run the heuristic (a hevjax.Heuristic's thresholds) on one cycle; returns (fuel kg, final SOC)."""
     line = optimal_line(model) if line is None else line
-    soc_low, soc_high = float(h.soc_low), float(h.soc_high)
+    soc_low, soc_high, soc_assist, p_assist = float(h.soc_low), float(h.soc_high), float(h.soc_assist), \
+        float(h.assist_power)
     p_min, a_max = float(h.engine_min_power), float(h.acceleration_max)
     p_ch, p_dis, n = float(h.charge_power_max), float(h.discharge_power_max), h.candidates
     v, a, torque, wheel_speed, gears = model.demand(speed)
-    soc, charging, fuel = soc0, False, 0.0
+    soc, charging, assisting, fuel = soc0, False, False, 0.0
     for k in range(v.size):
         g = gears[k]
         gi = min(max(g, 1), model.ig.size) - 1
@@ -156,8 +157,14 @@ def heuristic_cycle(model, h, speed, soc0=0.5, line=None):
         t_opt = min(float(interp1d(w, model.e_speed, line)), tmax)
         t_dem = torque[k] / (ratio * eff) if (g > 0 and torque[k] > 0) else 0.0
         charging = True if soc <= soc_low else (False if soc >= soc_high else charging)
-        on = True if charging else power > p_min
-        tq = max(t_opt, t_dem) if charging else min(t_dem, tmax)
+        assisting = False if soc <= soc_low else (True if soc >= soc_assist else (assisting and soc > soc_high))
+        if charging:
+            on, tq = True, max(t_opt, t_dem)
+        elif assisting:  # the motor takes p_assist of the demand
+            on, tq = power - p_assist > p_min, min(t_dem * min(max(1 - p_assist / power, 0), 1) if power > 0 else
+                                                   t_dem, tmax)
+        else:
+            on, tq = power > p_min, min(t_dem, tmax)
         full = a[k] >= a_max
         on = (on or full) and engaged and power >= 0
         tq = tmax if full else tq

@@ -3,6 +3,7 @@ the optimiser's result is judged by the exact ECMS, and the CLI."""
 
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -133,6 +134,24 @@ def test_relaxed_heuristic_tends_to_the_exact_strategy(params, short, heuristic_
     assert float(t.fuel) == pytest.approx(float(exact.fuel[0]), rel=1e-6)
     assert float(t.soc_final) == pytest.approx(float(exact.soc_final[0]), abs=1e-7)
     assert float(t.engine_events) == pytest.approx(int(exact.engine_events[0]), abs=1e-3)
+
+
+def test_relaxed_heuristic_tends_to_the_exact_strategy_in_assist_mode(params, short):
+    """soc_high 0.47, soc_assist 0.48 from SOC 0.50: the assist mode sets, then resets on this part."""
+    from hevjax._calibrate import HEURISTIC_SCALES, HeuristicRelaxation
+
+    _, b = short
+    base = eqx.tree_at(lambda h: h.soc_assist, hevjax.Heuristic.from_config(), jnp.asarray(0.48))
+    z = jnp.asarray([0.40, 0.47, 1e4, 2.0]) / jnp.asarray(HEURISTIC_SCALES)
+    rel = HeuristicRelaxation(base=base)
+    exact = hevjax.simulate(params, rel.controller(z), b, trajectory=True)
+    soc = np.asarray(exact.trajectory.soc[0])
+    assert soc.min() < 0.47  # the reset happens
+    printed = hevjax.simulate(params, eqx.tree_at(lambda h: h.soc_assist, rel.controller(z), jnp.asarray(1.0)), b)
+    assert float(printed.summary.fuel[0]) > float(exact.summary.fuel[0]) + 1e-4  # the assist mode acted
+    t = jax.jit(lambda z: rel.rollout(params, z, b.speed[0], b.slope[0], b.n_steps[0], params.soc_initial, 1e-9))(z)
+    assert float(t.fuel) == pytest.approx(float(exact.summary.fuel[0]), rel=1e-6)
+    assert float(t.soc_final) == pytest.approx(float(exact.summary.soc_final[0]), abs=1e-7)
 
 
 def test_relaxed_heuristic_gradient_is_finite_and_matches_differences(params, heuristic_rollout):

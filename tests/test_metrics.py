@@ -2,6 +2,7 @@
 
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -173,9 +174,27 @@ def test_heuristic_keeps_soc_window_on_random100(params):
     assert fuel < 0.9 * float(hevjax.fuel_l_per_100km(params, thermal.fuel.sum(), thermal.distance.sum()))
 
 
+def test_assist_mode_keeps_regeneration_off_the_top_of_the_window(params):
+    """Fig. 2.3 as printed (soc_assist 1.0) charges US06 to the top of the window by regeneration
+    alone (the engine meets the demand, the motor never discharges); the assist mode keeps it
+    below, and it is the printed rule until the SOC reaches soc_assist."""
+    shipped = hevjax.Heuristic.from_config()
+    printed = eqx.tree_at(lambda h: h.soc_assist, shipped, jnp.asarray(1.0))
+    c = hevjax.batch_cycles([hevjax.load_cycle("us06")])
+    a = hevjax.simulate(params, shipped, c, trajectory=True)
+    b = hevjax.simulate(params, printed, c, trajectory=True)
+    soc_a, soc_b = np.asarray(a.trajectory.soc[0]), np.asarray(b.trajectory.soc[0])
+    assert soc_b.max() > 0.699 and soc_a.max() < 0.69
+    first = int(np.argmax(soc_b >= float(shipped.soc_assist)))  # the step that first reaches soc_assist
+    np.testing.assert_array_equal(soc_a[:first + 1], soc_b[:first + 1])
+    assert int(a.summary.infeasible_steps[0]) == 0
+
+
 @pytest.mark.parametrize("mutate, message", [
     (lambda h: h.update(soc_low=0.7), r"heuristic.soc_low = 0.7: must be < heuristic.soc_high = 0.55"),
     (lambda h: h.update(candidates=0), r"heuristic.candidates = 0: out of range; must be > 0"),
+    (lambda h: h.update(soc_assist=0.5), r"heuristic.soc_assist = 0.5: must be > heuristic.soc_high = 0.55 \(1.0: no"),
+    (lambda h: h.update(assist_power_kw=-1.0), r"heuristic.assist_power_kw = -1.0: out of range; must be >= 0"),
     (lambda h: h.pop("soc_high"), r"heuristic.soc_high: missing key"),
     (lambda h: h.update(gain=1), r"heuristic.gain: unknown key"),
 ])

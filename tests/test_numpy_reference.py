@@ -3,6 +3,8 @@
 import pathlib
 import sys
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -17,8 +19,11 @@ def cycles():
     return hevjax.load_cycles("nedc,artemis_urban,random100_003")
 
 
-def test_heuristic_equals_numpy_loop(params, cycles):
+@pytest.mark.parametrize("soc_assist", [None, 0.52], ids=["shipped", "assist from 0.52"])
+def test_heuristic_equals_numpy_loop(params, cycles, soc_assist):
     h = hevjax.Heuristic.from_config()
+    if soc_assist is not None:  # the assist mode on most of every cycle
+        h = eqx.tree_at(lambda h: (h.soc_high, h.soc_assist), h, (jnp.asarray(0.51), jnp.asarray(soc_assist)))
     s = hevjax.simulate(params, h, hevjax.batch_cycles(cycles)).summary
     model = NumpyModel(params)
     for i, c in enumerate(cycles):

@@ -535,6 +535,8 @@ class HeuristicSpec:
     acceleration_max: float  # m/s^2, a_max: full engine power at or above
     charge_power_max: float  # W, battery charge-power limit (> 0)
     discharge_power_max: float  # W, battery discharge-power limit (> 0)
+    soc_assist: float  # assist mode from here (until soc_high): hevjax's extension, docs/heuristic.md
+    assist_power: float  # W, the motor's share of the demand in assist mode (0: Fig. 2.3 as printed)
     candidates: int  # engine-torque candidates per step
 
 
@@ -615,6 +617,8 @@ _STRATEGY_SCHEMA = {
         "acceleration_max_m_s2": ("acceleration_max", "num", 1.0, "pos"),
         "battery_charge_power_max_kw": ("charge_power_max", "num", 1e3, "pos"),
         "battery_discharge_power_max_kw": ("discharge_power_max", "num", 1e3, "pos"),
+        "soc_assist": ("soc_assist", "num", 1.0, "unit"),
+        "assist_power_kw": ("assist_power", "num", 1e3, "nonneg"),
         "candidates": ("candidates", "int", 1, "pos"),
     }),
     "ecms": (EcmsSpec, {**_ECMS_KEYS, "torques": ("torques", "int", 1, "pos")}),
@@ -677,6 +681,9 @@ def load_strategy_config(source: str | pathlib.Path | Mapping[str, Any] | None =
     h = raw["heuristic"]
     if not h["soc_low"] < h["soc_high"]:
         raise ValueError(f"heuristic.soc_low = {h['soc_low']!r}: must be < heuristic.soc_high = {h['soc_high']!r}")
+    if not h["soc_high"] < h["soc_assist"]:
+        raise ValueError(f"heuristic.soc_assist = {h['soc_assist']!r}: must be > heuristic.soc_high = "
+                         f"{h['soc_high']!r} (1.0: no assist mode)")
     d = raw["driveability"]
     if not d["noise_engine_off_below_kmh"] < d["noise_torque_cap_until_kmh"]:
         raise ValueError(f"driveability.noise_engine_off_below_kmh = {d['noise_engine_off_below_kmh']!r}: must be < "

@@ -192,30 +192,36 @@ def heuristic_from_vector(z, base):
                        (z[0] * sc[0], z[1] * sc[1], z[2] * sc[2], z[3] * sc[3]))
 
 
-def relaxed_heuristic_step(params, h, soc, charging, p_on, optimal_line, demand, tau):
+def relaxed_heuristic_step(params, h, soc, mode, p_on, optimal_line, demand, tau):
     """One relaxed step of the rule-based :class:`hevjax.Heuristic`: its thresholds become sigmoids
-    of width ``tau * HEURISTIC_WIDTHS`` (the charge mode a probability ``charging``, set below
-    ``soc_low``, reset above ``soc_high``), and its "admissible candidate nearest to the target" a
-    soft-nearest (weights ``softmax(-distance / (tau * 5 N m))``), for the engine-on and the
-    engine-off target mixed by the probability of the engine being on.
+    of width ``tau * HEURISTIC_WIDTHS`` (the modes probabilities ``mode = [charge, assist]``: charge
+    set below ``soc_low``, reset above ``soc_high``; assist set above ``soc_assist``, reset below
+    ``soc_high``), and its "admissible candidate nearest to the target" a soft-nearest (weights
+    ``softmax(-distance / (tau * 5 N m))``), for the engine-on and the engine-off target mixed by
+    the probability of the engine being on.
 
-    Returns ``(fuel kg, next SOC, next charge-mode probability, next engine-on probability,
+    Returns ``(fuel kg, next SOC, next mode probabilities (2,), next engine-on probability,
     expected event)``; as ``tau -> 0`` the exact strategy's step."""
     from ..model._powertrain import Control
 
     w_soc, w_power, w_acc, w_torque = (tau * w for w in HEURISTIC_WIDTHS)
     power, engaged, t_max, t_opt, t_dem = h.rule_inputs(params, demand, optimal_line)
-    set_ = jax.nn.sigmoid((h.soc_low - soc) / w_soc)
-    reset = jax.nn.sigmoid((soc - h.soc_high) / w_soc)
-    c = set_ + (1 - set_) * (1 - reset) * charging          # exact: set wins, then reset, else keep
+    low = jax.nn.sigmoid((h.soc_low - soc) / w_soc)
+    above_high = jax.nn.sigmoid((soc - h.soc_high) / w_soc)
+    high = jax.nn.sigmoid((soc - h.soc_assist) / w_soc)
+    c = low + (1 - low) * (1 - above_high) * mode[0]          # exact: soc_low wins, then the reset, else keep
+    a = (1 - low) * (high + (1 - high) * above_high * mode[1])  # then soc_assist, then the reset, else keep
     on_electric = jax.nn.sigmoid((power - h.engine_min_power) / w_power)
+    on_assist = jax.nn.sigmoid((power - h.assist_power - h.engine_min_power) / w_power)
+    share = jnp.clip(1.0 - h.assist_power / jnp.where(power > 0, power, 1.0), 0.0, 1.0)
     full = jax.nn.sigmoid((demand.acceleration - h.acceleration_max) / w_acc)
     gate = (engaged & (power >= 0)).astype(soc.dtype)
-    p_charge, p_electric = c, (1 - c) * on_electric
-    p_rule = full + (1 - full) * (p_charge + p_electric)     # engine on, before the gate
+    p_charge, p_electric, p_assist = c, (1 - c) * (1 - a) * on_electric, (1 - c) * a * on_assist
+    p_rule = full + (1 - full) * (p_charge + p_electric + p_assist)  # engine on, before the gate
     wanted_on = gate * p_rule
     torque = (full * t_max + (1 - full) * (p_charge * jnp.maximum(t_opt, t_dem)
-                                           + p_electric * jnp.minimum(t_dem, t_max))) / jnp.maximum(p_rule, 1e-12)
+                                           + p_electric * jnp.minimum(t_dem, t_max)
+                                           + p_assist * jnp.minimum(t_dem * share, t_max))) / jnp.maximum(p_rule, 1e-12)
     torque = jnp.minimum(torque, t_max)
     grid = engine_candidates(params, demand, h.candidates)
     controls = Control(engine_on=jnp.concatenate([jnp.array([True, False]), grid.engine_on]),
@@ -238,7 +244,7 @@ def relaxed_heuristic_step(params, h, soc, charging, p_on, optimal_line, demand,
     w = wanted_on * soft_nearest(True, torque, 0) + (1 - wanted_on) * soft_nearest(False, 0.0, 1)
     on_f = on.astype(soc.dtype)
     event = jnp.sum(w * (on_f * (1 - p_on) + (1 - on_f) * p_on))
-    return jnp.sum(w * r.fuel), jnp.sum(w * r.soc), c, jnp.sum(w * on_f), event
+    return jnp.sum(w * r.fuel), jnp.sum(w * r.soc), jnp.stack([c, a]), jnp.sum(w * on_f), event
 
 
 class HeuristicRelaxation(Relaxation):
@@ -254,13 +260,13 @@ class HeuristicRelaxation(Relaxation):
         h = self.controller(z)
         _, optimal_line = h.init(params)
 
-        def step_fn(soc, soft, d):  # soft state: (charge-mode probability, engine-on probability)
-            f, soc_next, c_next, p_next, event = relaxed_heuristic_step(params, h, soc, soft[0], soft[1],
+        def step_fn(soc, soft, d):  # soft state: (mode probabilities [charge, assist], engine-on probability)
+            f, soc_next, m_next, p_next, event = relaxed_heuristic_step(params, h, soc, soft[0], soft[1],
                                                                         optimal_line, d, tau)
-            return f, soc_next, (c_next, p_next), event
+            return f, soc_next, (m_next, p_next), event
 
         zero = jnp.zeros((), params.soc_initial.dtype)
-        return _relaxed_scan(params, step_fn, (zero, zero), speed, slope, n_steps, soc0)
+        return _relaxed_scan(params, step_fn, (jnp.zeros(2, zero.dtype), zero), speed, slope, n_steps, soc0)
 
 
 @eqx.filter_jit

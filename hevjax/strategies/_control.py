@@ -299,6 +299,10 @@ class Heuristic(AbstractController):
     engine speed), the motor takes the rest (charging). *Electric first* from
     ``soc_high`` until ``soc_low``: engine off while ``P_pwt <= P_eng,min``, else
     the engine alone meets the demand, up to full power, the motor the rest.
+    *Assist* (hevjax's extension, docs/heuristic.md; ``soc_assist >= 1``: never) from
+    ``soc_assist`` until ``soc_high``: electric first with the motor taking
+    ``assist_power`` (W) of ``P_pwt`` (the engine off while ``P_pwt - assist_power
+    <= P_eng,min``), so that regeneration cannot carry the SOC to the top of the window.
     In any mode: full engine power at ``a >= a_max``; braking (``P_pwt < 0``) is
     regenerative with the engine off; no engine without an engaged gear.
 
@@ -316,6 +320,8 @@ class Heuristic(AbstractController):
     acceleration_max: Float[Array, ""]  # m/s^2
     charge_power_max: Float[Array, ""]  # W
     discharge_power_max: Float[Array, ""]  # W
+    soc_assist: Float[Array, ""] = eqx.field(default=1.0, converter=lambda x: jnp.asarray(x, float))
+    assist_power: Float[Array, ""] = eqx.field(default=0.0, converter=lambda x: jnp.asarray(x, float))  # W
     candidates: int = eqx.field(static=True, default=16)
 
     @classmethod
@@ -326,11 +332,13 @@ class Heuristic(AbstractController):
         h = load_strategy_config(source).heuristic
         return cls(soc_low=_f(h.soc_low), soc_high=_f(h.soc_high), engine_min_power=_f(h.engine_min_power),
                    acceleration_max=_f(h.acceleration_max), charge_power_max=_f(h.charge_power_max),
-                   discharge_power_max=_f(h.discharge_power_max), candidates=h.candidates)
+                   discharge_power_max=_f(h.discharge_power_max), soc_assist=_f(h.soc_assist),
+                   assist_power=_f(h.assist_power), candidates=h.candidates)
 
     def init(self, params):
-        # (charge mode, optimal-line torque at each node of the engine map's speed axis)
-        return jnp.zeros((), bool), _optimal_line(params)
+        # (mode: 0 charge, 1 electric first, 2 assist; optimal-line torque at each node of the engine
+        # map's speed axis)
+        return jnp.ones((), jnp.int32), _optimal_line(params)
 
     @staticmethod
     def rule_inputs(params, demand, optimal_line):
@@ -345,8 +353,8 @@ class Heuristic(AbstractController):
         return power, engaged, t_max, t_opt, engine_torque_for_demand(params, demand)
 
     def mode_targets(self, params, demand, optimal_line) -> Control:
-        """The rule's engine state and torque in each mode, leading axis 2: ``[charge, electric first]``
-        (the mode is the only thing the SOC decides)."""
+        """The rule's engine state and torque in each mode, leading axis 3: ``[charge, electric first,
+        assist]`` (the mode is the only thing the SOC decides)."""
         power, engaged, t_max, t_opt, t_dem = self.rule_inputs(params, demand, optimal_line)
         full = demand.acceleration >= self.acceleration_max
 
@@ -357,15 +365,17 @@ class Heuristic(AbstractController):
 
         charge = finish(jnp.ones((), bool), jnp.maximum(t_opt, t_dem))
         electric = finish(power > self.engine_min_power, jnp.minimum(t_dem, t_max))
-        return Control(engine_on=jnp.stack([charge[0], electric[0]]), engine_torque=jnp.stack([charge[1], electric[1]]))
+        engine_share = jnp.clip(1.0 - self.assist_power / jnp.where(power > 0, power, 1.0), 0.0, 1.0)
+        assist = finish(power - self.assist_power > self.engine_min_power, jnp.minimum(t_dem * engine_share, t_max))
+        return Control(engine_on=jnp.stack([charge[0], electric[0], assist[0]]),
+                       engine_torque=jnp.stack([charge[1], electric[1], assist[1]]))
 
     def target(self, params, state, controller_state, demand):
         """The rule's engine state and torque, and the next controller state."""
-        charging, optimal_line = controller_state
-        charging = _next_mode(self, state.soc, charging)
+        mode, optimal_line = controller_state
+        mode = _next_mode(self, state.soc, mode)
         targets = self.mode_targets(params, demand, optimal_line)
-        j = jnp.where(charging, 0, 1)
-        return targets.engine_on[j], targets.engine_torque[j], (charging, optimal_line)
+        return targets.engine_on[mode], targets.engine_torque[mode], (mode, optimal_line)
 
     def rule_table(self, params, demand, optimal_line) -> "RuleTable":
         """The step's :class:`RuleTable` (what :meth:`step` evaluates that the SOC does not change)."""
@@ -382,12 +392,11 @@ class Heuristic(AbstractController):
 
     def _decide(self, params, state, controller_state, demand):
         """The rule's decision without a constraint (a :class:`Decision`, the chosen candidate's step with it)."""
-        charging, optimal_line = controller_state
+        mode, optimal_line = controller_state
         table = demand.candidates
         if not (isinstance(table, RuleTable) and table.grid.n_torques == self.candidates):
             table = self.rule_table(params, demand, optimal_line)
-        charging = _next_mode(self, state.soc, charging)
-        j = jnp.where(charging, 0, 1)
+        j = mode = _next_mode(self, state.soc, mode)
         on, torque = table.targets.engine_on[j], table.targets.engine_torque[j]
         grid = table.grid
         controls = Control(engine_on=jnp.concatenate([on[None], grid.controls.engine_on]),
@@ -404,7 +413,7 @@ class Heuristic(AbstractController):
         pick = jnp.where(any_admissible, best_admissible, jnp.where(any_feasible, best_feasible, 0))
         # the chosen candidate's step comes with it (the rule's target's too: its drive stage is in the table)
         return Decision(engine_on=controls.engine_on[pick], engine_torque=controls.engine_torque[pick],
-                        result=jax.tree_util.tree_map(lambda a: a[pick], r)), (charging, optimal_line)
+                        result=jax.tree_util.tree_map(lambda a: a[pick], r)), (mode, optimal_line)
 
 
 def _optimal_line(params):
@@ -412,14 +421,17 @@ def _optimal_line(params):
     return jax.vmap(lambda w: engine_optimal_torque(params, w, 256))(params.engine.speed)
 
 
-def _next_mode(h: Heuristic, soc, charging):
-    """The charge mode after the SOC hysteresis: set at ``soc_low``, reset at ``soc_high``."""
-    return jnp.where(soc <= h.soc_low, True, jnp.where(soc >= h.soc_high, False, charging))
+def _next_mode(h: Heuristic, soc, mode):
+    """The mode after the SOC hystereses (0 charge, 1 electric first, 2 assist): charge from
+    ``soc_low`` until ``soc_high``, assist from ``soc_assist`` until ``soc_high``."""
+    keep = jnp.where(mode == 0, soc < h.soc_high, jnp.where(mode == 2, soc > h.soc_high, True))
+    mode = jnp.where(keep, mode, 1)
+    return jnp.where(soc <= h.soc_low, 0, jnp.where(soc >= h.soc_assist, 2, mode)).astype(jnp.int32)
 
 
 class RuleTable(eqx.Module):
-    """:class:`Heuristic`'s step table: the rule's target in each mode (``targets``, leading axis 2:
-    charge, electric first) with its drive stage (``points``, per-step fields stored once), and the
+    """:class:`Heuristic`'s step table: the rule's target in each mode (``targets``, leading axis 3:
+    charge, electric first, assist) with its drive stage (``points``, per-step fields stored once), and the
     :class:`~hevjax._powertrain.CandidateTable` of its ``candidates`` grid torques (``grid``)."""
 
     targets: Control

@@ -6,6 +6,8 @@ heuristic:                         # rule-based strategy, thesis Figure 2.3
   acceleration_max_m_s2: 2.0       # a_max: full engine power at or above this acceleration
   battery_charge_power_max_kw: 15.0
   battery_discharge_power_max_kw: 15.0
+  soc_assist: 0.60                 # assist mode when SOC rises to this (until soc_high); 1.0: none (Fig. 2.3 as printed)
+  assist_power_kw: 10.0            # the motor's share of the demand in assist mode (hevjax's choice, docs/heuristic.md)
   candidates: 16                   # engine-torque candidates per step (plus the rule target and engine off)
 
 ecms:                              # adaptive ECMS, thesis 2.34-2.38: s_k = s0 - kp (x_k - 0.50)
