@@ -36,6 +36,7 @@ from .model._config import (
     PlausibilityWarning,
     VehicleSpec,
     default_config_path,
+    default_strategies_path,
     load_config,
     load_strategy_config,
     plausibility_errors,

@@ -102,3 +102,29 @@ def test_dp_dwell_is_a_strategy_of_the_cli(params, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["minimum_dwell_s"] == 20.0 and all(r["dp_feasible"])
     assert r["rule_counts"]["short_by_no_admissible"] == 0
+
+
+def test_the_optimum_under_all_four_rules_bounds_every_online_strategy_under_them(params):
+    """The regret table's check on two random100 cycles: under the four rules (20 s dwell), the
+    DP's replay through the rules (the table's 201 SOC nodes) has an SOC-corrected fuel no higher
+    than any on-line strategy's under the same rules, cycle by cycle. The rules give way to both."""
+    rules = dataclasses.replace(_rules(20.0), noise=True, high_speed=True, deceleration=True)
+    cycles = [c for c in hevjax.load_random100() if c.name in ("random100_098", "random100_045")]
+    f = jnp.asarray
+    grid = hevjax.sdp_grid(params, n_soc=5, speed_step=6.0, acceleration_step=1.0, acceleration_limit=3.0)
+    sdp_map, _ = hevjax.sdp_solve(params, grid=grid, n_torques=5, max_iterations=6)
+    table = hevjax.lookahead_table(params, horizon_s=5.0, soc_points=3, n_torques=5, factor=(1.0, 3.0, 5.0),
+                                   speed_step=6.0, acceleration_step=1.0, acceleration_limit=3.0)
+    online = {"heuristic": hevjax.Heuristic.from_config(),
+              "ecms": hevjax.ECMS(s0=f(2.97), kp=f(3.0), psi=f(0.0)),
+              "ecms-predictive": hevjax.PredictiveECMS(s0=f(2.97), kp=f(8.0), psi=f(1e-4), lookahead_weight=f(0.125),
+                                                       table=table),
+              "sdp": hevjax.SDP(map=sdp_map)}
+    sol = hevjax.dp_solve_cycles_dwell(params, cycles, rules, n_soc=201)
+    assert bool(np.all(sol.feasible))
+    key = "fuel_l_per_100km_corrected"
+    optimum = hevjax.run_strategy(params, hevjax.replay_under_rules(sol, rules), cycles, per_cycle=True)["per_cycle"]
+    for name, ctrl in online.items():
+        r = hevjax.run_strategy(params, hevjax.with_driveability(ctrl, rules), cycles)["per_cycle"]
+        for c in cycles:
+            assert optimum[c.name][key] <= r[c.name][key] + 1e-9, (name, c.name, optimum[c.name][key], r[c.name][key])

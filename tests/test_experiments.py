@@ -26,6 +26,7 @@ SMOKE = {
     "cycles_report.py": ["--smoke", "--out", "{tmp}"],
     "dp_examples.py": ["--smoke"],
     "dwell_dp_report.py": ["--smoke", "--out", "{tmp}/dwell.json"],
+    "heuristic_assist_report.py": ["--smoke", "--out", "{tmp}/assist.json"],
     "ecms_report.py": ["--smoke", "--out", "{tmp}"],
     "generalisation_report.py": ["--smoke", "--out", "{tmp}/generalisation.json"],
     "results_tables.py": [str(ROOT / "docs" / "study")],
