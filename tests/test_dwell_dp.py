@@ -4,6 +4,7 @@ through the rule, and the unconstrained DP as its limit."""
 import dataclasses
 import itertools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -25,19 +26,23 @@ def pull_away():
     return hevjax.Cycle("pull_away", v, np.zeros_like(v))
 
 
-def test_dwell_dp_equals_brute_force_over_every_control_sequence(params, pull_away):
-    """Every candidate sequence (4^6) replayed through MinimumDwell (3 s): the rule makes each one
-    legal, so the cheapest admissible replay is the constrained optimum; the DP finds it (final
-    SOC free)."""
+@pytest.mark.parametrize("all_four", [False, True], ids=["dwell", "all four rules"])
+def test_dwell_dp_equals_brute_force_over_every_control_sequence(params, pull_away, all_four):
+    """Every candidate sequence (4^6) replayed through MinimumDwell (3 s), and through all four
+    rules: the rules make each one legal (they override or give way where they must), so the
+    cheapest admissible replay is the constrained optimum; the DP finds it (final SOC free). So
+    the DP bounds any strategy choosing among these candidates under the same rules."""
     rules = _rules(3.0)
+    if all_four:  # the noise rules bind here (engine off below 20 km/h, capped up to 50 km/h)
+        rules = dataclasses.replace(rules, noise=True, high_speed=True, deceleration=True)
     sol = hevjax.dp_solve_cycles_dwell(params, [pull_away], rules, n_soc=101, n_torques=N_TORQUES, soc_tolerance=0.2)
     assert bool(sol.feasible[0])
     n = hevjax.candidate_count(N_TORQUES)
     seqs = np.array(list(itertools.product(range(n), repeat=pull_away.n_steps)), np.int32)
-    ctrl = hevjax.with_driveability(hevjax.Replay(choice=jnp.asarray(seqs), n_torques=N_TORQUES), rules)
-    ctrl = type(ctrl)(**{**{f.name: getattr(ctrl, f.name) for f in dataclasses.fields(ctrl)},
-                         **{k: jnp.full(len(seqs), getattr(ctrl, k)) for k in ("min_dwell", "soc_margin",
-                                                                              "steep_deceleration")}})
+    choice = jnp.asarray(seqs)
+    ctrl = hevjax.with_driveability(hevjax.Replay(choice=choice, n_torques=N_TORQUES), rules)
+    ctrl = jax.tree_util.tree_map(lambda x: x if x is choice else jnp.broadcast_to(x, (len(seqs),) + jnp.shape(x)),
+                                  ctrl)
     s = hevjax.simulate_cycles(params, ctrl, [pull_away] * len(seqs), per_cycle=True)
     admissible = np.asarray(s.infeasible_steps) == 0  # every applied control without a Status bit
     best = float(np.min(np.asarray(s.fuel)[admissible]))
@@ -102,29 +107,3 @@ def test_dp_dwell_is_a_strategy_of_the_cli(params, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["minimum_dwell_s"] == 20.0 and all(r["dp_feasible"])
     assert r["rule_counts"]["short_by_no_admissible"] == 0
-
-
-def test_the_optimum_under_all_four_rules_bounds_every_online_strategy_under_them(params):
-    """The regret table's check on two random100 cycles: under the four rules (20 s dwell), the
-    DP's replay through the rules (the table's 201 SOC nodes) has an SOC-corrected fuel no higher
-    than any on-line strategy's under the same rules, cycle by cycle. The rules give way to both."""
-    rules = dataclasses.replace(_rules(20.0), noise=True, high_speed=True, deceleration=True)
-    cycles = [c for c in hevjax.load_random100() if c.name in ("random100_098", "random100_045")]
-    f = jnp.asarray
-    grid = hevjax.sdp_grid(params, n_soc=5, speed_step=6.0, acceleration_step=1.0, acceleration_limit=3.0)
-    sdp_map, _ = hevjax.sdp_solve(params, grid=grid, n_torques=5, max_iterations=6)
-    table = hevjax.lookahead_table(params, horizon_s=5.0, soc_points=3, n_torques=5, factor=(1.0, 3.0, 5.0),
-                                   speed_step=6.0, acceleration_step=1.0, acceleration_limit=3.0)
-    online = {"heuristic": hevjax.Heuristic.from_config(),
-              "ecms": hevjax.ECMS(s0=f(2.97), kp=f(3.0), psi=f(0.0)),
-              "ecms-predictive": hevjax.PredictiveECMS(s0=f(2.97), kp=f(8.0), psi=f(1e-4), lookahead_weight=f(0.125),
-                                                       table=table),
-              "sdp": hevjax.SDP(map=sdp_map)}
-    sol = hevjax.dp_solve_cycles_dwell(params, cycles, rules, n_soc=201)
-    assert bool(np.all(sol.feasible))
-    key = "fuel_l_per_100km_corrected"
-    optimum = hevjax.run_strategy(params, hevjax.replay_under_rules(sol, rules), cycles, per_cycle=True)["per_cycle"]
-    for name, ctrl in online.items():
-        r = hevjax.run_strategy(params, hevjax.with_driveability(ctrl, rules), cycles)["per_cycle"]
-        for c in cycles:
-            assert optimum[c.name][key] <= r[c.name][key] + 1e-9, (name, c.name, optimum[c.name][key], r[c.name][key])
