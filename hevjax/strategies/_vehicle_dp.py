@@ -195,8 +195,10 @@ def solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, p
     """Fill ``out`` (``choice``, ``fuel``, ``feasible``, ``soc_final``) for the cycles ``which``:
     by length bucket, in chunks of ``chunk`` cycles padded to their longest rounded up to half a
     bucket. ``solve(speed, slope, n_steps, memory_mb_per_cycle)`` solves one chunk and returns
-    the controls ``(chunk, N)``, the costs, the feasibility and the final SOCs."""
+    the controls ``(chunk, N)``, the costs, the feasibility and the final SOCs.
+    ``progress(done, total)`` after each chunk: the cycles of ``which`` solved so far."""
     subset = [cycles[i] for i in which]
+    done = 0
     for idx_local, batch in length_buckets(subset, bucket_steps):
         idx = which[idx_local]
         for start in range(0, len(idx), chunk):
@@ -213,8 +215,9 @@ def solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, p
                 out["fuel"][i] = float(cost[j])
                 out["feasible"][i] = bool(ok[j])
                 out["soc_final"][i] = float(xf[j])
+            done += n_in
             if progress is not None:
-                progress(int(idx[sel][-1]))
+                progress(done, len(which))
 
 
 def choices_array(solution: DPSolution) -> np.ndarray:
