@@ -26,6 +26,12 @@ PREDICTIVE_PSIS = (0.0, 1e-4, 5e-4, 1e-3)  # kg per event: ecms-predictive's psi
 EVENT_LIMIT = 2.0  # engine events per minute (the study's driveability limit)
 MATCH_EVENTS_PER_MIN = 2.0  # Fig. 3.14: psi matched per cycle to this many events per minute
 
+RULE_STEPS = (("4_3", "minimum dwell time of 20 s", dict(minimum_dwell=True)),
+              ("4_4", "+ noise rules", dict(minimum_dwell=True, noise=True)),
+              ("4_5", "+ high-speed rule", dict(minimum_dwell=True, noise=True, high_speed=True)),
+              ("4_6", "+ deceleration rule", dict(minimum_dwell=True, noise=True, high_speed=True, deceleration=True)))
+"""Tables 4.3-4.6: ``(table key, title, the rule switches)``, the rules added one by one (20 s dwell)."""
+
 
 def meets_soc_constraints(row: dict) -> bool:
     """The study's SOC constraints: the SOC window held and the final SOC high enough."""

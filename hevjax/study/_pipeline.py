@@ -30,6 +30,7 @@ from ..solvers._policy_iteration import result_code
 from . import _figures as figures
 from . import _tables as tables
 from ._calibration import (
+    RULE_STEPS,
     ALPHA_SWEEP_KEYS,
     BETA_SWEEP_KEYS,
     BETAS,
@@ -262,12 +263,6 @@ def _sdp_dwell(st: Study, alpha) -> dict:
     return by_dwell
 
 
-RULE_STEPS = (("4_3", "minimum dwell time of 20 s", dict(minimum_dwell=True)),
-              ("4_4", "+ noise rules", dict(minimum_dwell=True, noise=True)),
-              ("4_5", "+ high-speed rule", dict(minimum_dwell=True, noise=True, high_speed=True)),
-              ("4_6", "+ deceleration rule", dict(minimum_dwell=True, noise=True, high_speed=True, deceleration=True)))
-
-
 def _rule_jobs(st: Study, cal: StudyCalibration) -> dict:
     """Tables 4.3-4.6: SDP and ECMS under the rules added one by one (two jobs per table)."""
     jobs = {}
@@ -295,10 +290,9 @@ def _regret_tables(st: Study, cal: StudyCalibration, rule_results: dict, jobs: d
     from . import _regret as regret
 
     sweep_rows, best, predictive = st.result(jobs["ecms-predictive"])
-    by_key = {"20 s dwell": "4_3", "all four rules": "4_6"}
     results = {}
-    for label, _ in regret.REGRET_RULES:
-        r_sdp, r_ecms = rule_results[by_key[label]]
+    for label, key in regret.REGRET_RULES:
+        r_sdp, r_ecms = rule_results[key]
         results[label] = {"DP under the rules": st.result(jobs[label]), "SDP": r_sdp, "ECMS": r_ecms,
                           "ecms-predictive": predictive[label]}
     psi, weight = best["psi"], best["lookahead_weight"]

@@ -13,11 +13,10 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from ._calibration import LOOKAHEAD_WEIGHTS, PREDICTIVE_PSIS, lowest_fuel_meeting_soc
+from ._calibration import LOOKAHEAD_WEIGHTS, PREDICTIVE_PSIS, RULE_STEPS, lowest_fuel_meeting_soc
 from ._tables import CORRECTED, CORRECTED_MEAN, Table
 
-REGRET_RULES = (("20 s dwell", dict(minimum_dwell=True)),
-                ("all four rules", dict(minimum_dwell=True, noise=True, high_speed=True, deceleration=True)))
+REGRET_RULES = (("20 s dwell", "4_3"), ("all four rules", "4_6"))  # (label, the RULE_STEPS table of its rules)
 REGRET_SOC_POINTS = 201  # the constrained DP's SOC grid (docs/driveability.md: converged to < 0.5 %)
 REGRET_COLUMNS = (("rules", "rules"), ("strategy", "strategy"),
                   ("fuel l/100km (SOC-corrected, total/total)", "fuel_l_per_100km"),
@@ -79,8 +78,9 @@ def constrained_optimum(st, rules, label):
 
 def regret_rules(st):
     """``(label, DriveabilitySpec)`` of each rule set of the table."""
-    return [(label, dataclasses.replace(st.base_rules, minimum_dwell_s=20.0, **switches))
-            for label, switches in REGRET_RULES]
+    switches = {key: sw for key, _, sw in RULE_STEPS}
+    return [(label, dataclasses.replace(st.base_rules, minimum_dwell_s=20.0, **switches[key]))
+            for label, key in REGRET_RULES]
 
 
 def _gap(value, optimum):
