@@ -61,17 +61,14 @@ def predictive_calibration(st, s0, kp) -> tuple[list, dict]:
 def constrained_optimum(st, rules, label):
     """The DP under ``rules`` on the study's cycles, replayed through them (a StrategySummary)."""
     from ..strategies._dwell_dp import dp_solve_cycles_dwell, replay_under_rules
-    from ._runs import run_strategy
+    from ._runs import dwell_optimum_info, run_strategy
 
     st.log(f"the optimum under the rules ({label}; DP on {REGRET_SOC_POINTS} SOC nodes) ...")
     def progress(*a):
         st.log(f"  DP under the rules ({label}): " + "/".join(str(x) for x in a))
 
     r = dp_solve_cycles_dwell(st.params, st.cycles, rules, n_soc=REGRET_SOC_POINTS, progress=progress)
-    info = dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r.fuel, r.feasible)],
-                soc_points=r.soc_points.tolist(), optimum_feasible=r.feasible.tolist(),
-                optimum_reason=[None if ok else f"DP under the rules ({label}): no admissible path reaches the final "
-                                f"SOC window on the {n}-point SOC grid" for ok, n in zip(r.feasible, r.soc_points)])
+    info = dwell_optimum_info(r, f"DP under the rules ({label})")
     return run_strategy(st.params, replay_under_rules(r, rules), st.cycles, name="dp-dwell", per_cycle=True,
                         info=info, bucket_steps=1200)
 

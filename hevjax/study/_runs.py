@@ -78,13 +78,19 @@ def _dp_dwell(params, cycles, strategy_config, progress):
 
     rules = dataclasses.replace(load_strategy_config(strategy_config).driveability, minimum_dwell=True)
     r = dp_solve_cycles_dwell(params, cycles, rules, progress=progress)
-    info = dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r.fuel, r.feasible)],
-                dp_feasible=r.feasible.tolist(), soc_points=r.soc_points.tolist(),
-                minimum_dwell_s=rules.minimum_dwell_s, optimum_feasible=r.feasible.tolist(),
-                driveability=[k for k in ("minimum_dwell", "noise", "high_speed", "deceleration") if getattr(rules, k)],
-                optimum_reason=[None if ok else f"DP under the dwell time: no admissible path reaches the final SOC "
-                                f"window on the {n}-point SOC grid" for ok, n in zip(r.feasible, r.soc_points)])
+    info = dict(dwell_optimum_info(r, "DP under the dwell time"), dp_feasible=r.feasible.tolist(),
+                minimum_dwell_s=rules.minimum_dwell_s,
+                driveability=[k for k in ("minimum_dwell", "noise", "high_speed", "deceleration") if getattr(rules, k)])
     return replay_under_rules(r, rules), True, info
+
+
+def dwell_optimum_info(r, what: str) -> dict:
+    """The settings a result of the DP under the rules carries (``r``: its :class:`hevjax.DPSolution`):
+    the fuel per cycle (g, None where infeasible), the SOC grids, and why a cycle has no optimum."""
+    return dict(dp_fuel_g=[float(f * 1e3) if ok else None for f, ok in zip(r.fuel, r.feasible)],
+                soc_points=r.soc_points.tolist(), optimum_feasible=r.feasible.tolist(),
+                optimum_reason=[None if ok else f"{what}: no admissible path reaches the final SOC window on the "
+                                f"{n}-point SOC grid" for ok, n in zip(r.feasible, r.soc_points)])
 
 
 def _ecms(params, cycles, strategy_config, progress):
