@@ -35,6 +35,15 @@ def _enumerate(step, x0, n_controls, n, in_target):
     return best
 
 
+def _assert_equals_enumeration(sol, expected):
+    """The DP's path is infeasible exactly where enumeration finds none, else it costs the same."""
+    if np.isinf(expected):
+        assert not bool(sol.feasible) and np.isinf(float(sol.total_cost))
+    else:
+        assert bool(sol.feasible)
+        assert float(sol.total_cost) == pytest.approx(expected, abs=1e-9)
+
+
 # --- tiny grid-aligned problems: every method equals brute force, with either store ------------
 
 MOVES_3D = np.array(list(itertools.product([-1.0, 0.0, 1.0], repeat=3)))[::2]  # 14 controls
@@ -65,11 +74,7 @@ def test_3d_equals_brute_force(method, store, n, weights, x0):
 
     expected = _enumerate(step, np.asarray(x0, float), len(MOVES_3D), n,
                           lambda x: bool(np.all((x >= [1, 0, 0]) & (x <= [2, 1, 2]))))
-    if np.isinf(expected):
-        assert not bool(sol.feasible) and np.isinf(float(sol.total_cost))
-    else:
-        assert bool(sol.feasible)
-        assert float(sol.total_cost) == pytest.approx(expected, abs=1e-9)
+    _assert_equals_enumeration(sol, expected)
 
 
 @functools.partial(jax.jit, static_argnames=("method", "store"))
@@ -105,11 +110,7 @@ def test_1d_equals_brute_force_every_method(method, store, n, weights, x0, goal,
     sol = _solve_1d(jnp.asarray(weights[:n]), jnp.asarray(bad[:n]), jnp.asarray([float(x0)]),
                     jnp.asarray(float(goal)), method, store)
     expected = _enumerate(step, float(x0), 3, n, lambda x: x == goal)
-    if np.isinf(expected):
-        assert not bool(sol.feasible) and np.isinf(float(sol.total_cost))
-    else:
-        assert bool(sol.feasible)
-        assert float(sol.total_cost) == pytest.approx(expected, abs=1e-9)
+    _assert_equals_enumeration(sol, expected)
 
 
 @functools.partial(jax.jit, static_argnames=("method", "store"))
@@ -164,11 +165,7 @@ def test_prefer_gives_way_as_brute_force_does(method, store, n, weights, x0, goa
     sol = _solve_give_way(jnp.asarray(weights[:n]), jnp.asarray(rule[:n]), jnp.asarray([float(x0)]),
                           jnp.asarray(float(goal)), method, store)
     expected = _enumerate(step, float(x0), 3, n, lambda x: x == goal)
-    if np.isinf(expected):
-        assert not bool(sol.feasible) and np.isinf(float(sol.total_cost))
-    else:
-        assert bool(sol.feasible)
-        assert float(sol.total_cost) == pytest.approx(expected, abs=1e-9)
+    _assert_equals_enumeration(sol, expected)
     # controls in chunks of one: the rule's "any preferred" still sees every control
     chunked = _solve_give_way(jnp.asarray(weights[:n]), jnp.asarray(rule[:n]), jnp.asarray([float(x0)]),
                               jnp.asarray(float(goal)), method, store, memory_mb=1e-6)
