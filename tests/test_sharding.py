@@ -94,12 +94,17 @@ SCRIPT = textwrap.dedent(r"""
         assert a == b, (a, b)
         return 0.0
 
-    def summary_diff(s, t):  # largest difference relative to max(1, |value|) over two pytrees of arrays
+    def summary_diff(s, t):
+        # Largest difference over two pytrees of arrays, relative to max(1, |value|) and, for a
+        # trajectory field (2-D), to max(1, the field's largest |value| on its cycle): a value that
+        # crosses zero (a motor power of a few W in a field of 10 kW) has the rounding of the field's
+        # scale (one ulp of 1e4 W is 2e-12 W), whichever program vectorised it.
         diffs = []
         for x, y in zip(jax.tree_util.tree_leaves(s), jax.tree_util.tree_leaves(t), strict=True):
             x, y = np.asarray(x, float), np.asarray(y, float)
             assert x.shape == y.shape, (x.shape, y.shape)
-            diffs.append(float(np.max(np.abs(x - y) / np.maximum(1.0, np.abs(x)), initial=0.0)))
+            scale = np.abs(x) if x.ndim < 2 else np.max(np.abs(x), axis=-1, keepdims=True, initial=0.0)
+            diffs.append(float(np.max(np.abs(x - y) / np.maximum(1.0, scale), initial=0.0)))
         return max(diffs)
 
     out = dict(device_count=jax.device_count(), x64=bool(jax.config.jax_enable_x64))
