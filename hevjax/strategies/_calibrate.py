@@ -213,15 +213,15 @@ def relaxed_heuristic_step(params, h, soc, mode, p_on, optimal_line, demand, tau
     a = (1 - low) * (high + (1 - high) * above_high * mode[1])  # then soc_assist, then the reset, else keep
     on_electric = jax.nn.sigmoid((power - h.engine_min_power) / w_power)
     on_assist = jax.nn.sigmoid((power - h.assist_power - h.engine_min_power) / w_power)
-    share = jnp.clip(1.0 - h.assist_power / jnp.where(power > 0, power, 1.0), 0.0, 1.0)
     full = jax.nn.sigmoid((demand.acceleration - h.acceleration_max) / w_acc)
     gate = (engaged & (power >= 0)).astype(soc.dtype)
     p_charge, p_electric, p_assist = c, (1 - c) * (1 - a) * on_electric, (1 - c) * a * on_assist
     p_rule = full + (1 - full) * (p_charge + p_electric + p_assist)  # engine on, before the gate
     wanted_on = gate * p_rule
+    t_assist = jnp.minimum(t_dem * h.assist_engine_share(power), t_max)
     torque = (full * t_max + (1 - full) * (p_charge * jnp.maximum(t_opt, t_dem)
                                            + p_electric * jnp.minimum(t_dem, t_max)
-                                           + p_assist * jnp.minimum(t_dem * share, t_max))) / jnp.maximum(p_rule, 1e-12)
+                                           + p_assist * t_assist)) / jnp.maximum(p_rule, 1e-12)
     torque = jnp.minimum(torque, t_max)
     grid = engine_candidates(params, demand, h.candidates)
     controls = Control(engine_on=jnp.concatenate([jnp.array([True, False]), grid.engine_on]),

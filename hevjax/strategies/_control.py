@@ -365,10 +365,14 @@ class Heuristic(AbstractController):
 
         charge = finish(jnp.ones((), bool), jnp.maximum(t_opt, t_dem))
         electric = finish(power > self.engine_min_power, jnp.minimum(t_dem, t_max))
-        engine_share = jnp.clip(1.0 - self.assist_power / jnp.where(power > 0, power, 1.0), 0.0, 1.0)
-        assist = finish(power - self.assist_power > self.engine_min_power, jnp.minimum(t_dem * engine_share, t_max))
+        assist = finish(power - self.assist_power > self.engine_min_power,
+                        jnp.minimum(t_dem * self.assist_engine_share(power), t_max))
         return Control(engine_on=jnp.stack([charge[0], electric[0], assist[0]]),
                        engine_torque=jnp.stack([charge[1], electric[1], assist[1]]))
+
+    def assist_engine_share(self, power):
+        """The engine's share of the drive power ``power`` (W) in assist mode, in [0, 1]."""
+        return jnp.clip(1.0 - self.assist_power / jnp.where(power > 0, power, 1.0), 0.0, 1.0)
 
     def target(self, params, state, controller_state, demand):
         """The rule's engine state and torque, and the next controller state."""

@@ -17,7 +17,8 @@ from ._calibration import LOOKAHEAD_WEIGHTS, PREDICTIVE_PSIS, RULE_STEPS, lowest
 from ._tables import CORRECTED, CORRECTED_MEAN, Table
 
 REGRET_RULES = (("20 s dwell", "4_3"), ("all four rules", "4_6"))  # (label, the RULE_STEPS table of its rules)
-REGRET_SOC_POINTS = 201  # the constrained DP's SOC grid (docs/driveability.md: converged to < 0.5 %)
+REGRET_SOC_POINTS = 201  # the constrained DP's SOC grid (docs/driveability.md: < 0.5 % on long cycles,
+#                           not on short urban ones)
 REGRET_COLUMNS = (("rules", "rules"), ("strategy", "strategy"),
                   ("fuel l/100km (SOC-corrected, total/total)", "fuel_l_per_100km"),
                   ("fuel l/100km (SOC-corrected, mean of cycles)", "fuel_l_per_100km_cycle_mean"),
