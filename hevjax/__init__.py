@@ -47,7 +47,8 @@ from .strategies._ecms import ECMS, default_ecms_factor, match_psi
 from .strategies._ecms_predictive import LookaheadTable, PredictiveECMS, lookahead_table
 from .strategies._pmp import PMP, equivalence_factor, pmp_solve
 from .strategies._vehicle_dp import Replay, dp_controls, dp_solve_cycles, vehicle_dp_model
-from .strategies._dwell_dp import dp_solve_cycles_dwell, dwell_dp_model, dwell_rules, hold_steps, replay_under_rules
+from .strategies._dwell_dp import (dp_solve_cycles_dwell, dwell_dp_model, dwell_rules, hold_steps, replay_under_rules,
+                                   resolve_cycles_dwell)
 from .cycles._cycles import (
     Cycle,
     CycleBatch,

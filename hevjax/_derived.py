@@ -117,7 +117,7 @@ def cached_pmp_solve(params, cycles: list, progress=None, **options):
     return r, path, False
 
 
-LOOKAHEAD_FORMAT = "hevjax.LookaheadTable/1"  # bump when lookahead_table's method changes its result
+LOOKAHEAD_FORMAT = "hevjax.LookaheadTable/2"  # bump when lookahead_table's method changes its result
 _LOOKAHEAD_AXES = ("soc", "speed", "acceleration", "factor")
 
 

@@ -107,3 +107,53 @@ def test_dp_dwell_is_a_strategy_of_the_cli(params, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["minimum_dwell_s"] == 20.0 and all(r["dp_feasible"])
     assert r["rule_counts"]["short_by_no_admissible"] == 0
+
+
+def test_resolving_some_cycles_on_a_finer_grid_is_solving_them_there(params, pull_away):
+    """``resolve_cycles_dwell``: the chosen cycles as ``dp_solve_cycles_dwell`` solves them on the
+    finer grid with the same final window, the others untouched; and its input errors."""
+    rules = _rules(3.0)
+    other = hevjax.Cycle("pull_away_slow", 0.5 * pull_away.speed, pull_away.slope)
+    cycles, tol = [pull_away, other], 0.2
+    coarse = hevjax.dp_solve_cycles_dwell(params, cycles, rules, n_soc=11, n_torques=N_TORQUES, soc_tolerance=tol)
+    fine = hevjax.dp_solve_cycles_dwell(params, [other], rules, n_soc=41, n_torques=N_TORQUES, soc_tolerance=tol)
+    r = hevjax.resolve_cycles_dwell(params, cycles, coarse, [1], rules, n_soc=41, soc_tolerance=tol,
+                                    n_torques=N_TORQUES)
+    assert r.soc_points.tolist() == [11, 41]
+    assert float(r.fuel[1]) == float(fine.fuel[0]) and np.array_equal(r.choice[1], fine.choice[0])
+    assert float(r.fuel[0]) == float(coarse.fuel[0]) and np.array_equal(r.choice[0], coarse.choice[0])
+    assert coarse.soc_points.tolist() == [11, 11]  # the input is left as it was
+    with pytest.raises(ValueError, match=r"which \[2\]; allowed: indices in \[0, 2\)"):
+        hevjax.resolve_cycles_dwell(params, cycles, coarse, [2], rules, n_soc=41, soc_tolerance=tol)
+    with pytest.raises(ValueError, match="solution has 2 cycle"):
+        hevjax.resolve_cycles_dwell(params, cycles[:1], coarse, [0], rules, n_soc=41, soc_tolerance=tol)
+    with pytest.raises(ValueError, match="n_soc 1; allowed"):
+        hevjax.resolve_cycles_dwell(params, cycles, coarse, [0], rules, n_soc=1, soc_tolerance=tol)
+
+
+def test_the_regret_optimum_is_refined_where_a_strategy_is_below_it(params, pull_away, monkeypatch):
+    """``refined_optimum``: the cycles where a rival is below the optimum are solved again on the
+    finer grids in turn (the same final window), the others are kept; with no rival below,
+    nothing is solved again."""
+    import types
+
+    from hevjax.study import _regret as regret
+
+    monkeypatch.setattr(regret, "REGRET_SOC_POINTS", 11)
+    monkeypatch.setattr(regret, "REGRET_REFINED_SOC_POINTS", (21, 41))
+    st = types.SimpleNamespace(params=params, cycles=[pull_away, hevjax.Cycle("slow", 0.5 * pull_away.speed,
+                                                                               pull_away.slope)], log=lambda m: None)
+    rules = _rules(3.0)
+    solved = regret.constrained_optimum(st, rules, "3 s dwell")
+    summary, r = solved
+    assert r.soc_points.tolist() == [11, 11]
+    rows = summary["per_cycle"]
+    rival = {"per_cycle": {"pull_away": dict(rows["pull_away"], fuel_l_per_100km_corrected=0.0),  # below here
+                           "slow": dict(rows["slow"])}}
+    refined = regret.refined_optimum(st, rules, "3 s dwell", solved, {"rival": rival})
+    assert refined["soc_points"] == [41, 11]  # still below on 21 nodes: then 41
+    assert refined["per_cycle"]["slow"] == rows["slow"]
+    fine = hevjax.dp_solve_cycles_dwell(params, [pull_away], rules, n_soc=41,
+                                        soc_tolerance=regret.regret_soc_tolerance(params))
+    assert refined["per_cycle"]["pull_away"]["fuel_g"] == pytest.approx(1e3 * float(fine.fuel[0]), rel=1e-9)
+    assert regret.refined_optimum(st, rules, "3 s dwell", solved, {"same": summary}) is summary

@@ -150,4 +150,7 @@ def test_regret_rows_take_the_gap_to_the_optimum_and_count_cycles_below_it():
     assert ecms["cycles_below_optimum"] == 1  # 5.9 < 6.0; the cycle without an optimum is not counted
     assert ecms["cycles_without_optimum"] == dp_row["cycles_without_optimum"] == 1
     assert ecms["short_dwell_share_pct"] == 25.0 and ecms["rules"] == "20 s dwell"
+    assert dp_row["optimum_grids"] is None  # a result without SOC grids (the DP's says which it used)
+    assert regret.cycles_below(optimum, {"ECMS": result(5.5, [4.5, 5.9, 7.0])}) == ["c1"]
+    assert regret._grid_counts({"soc_points": [801, 201, 201]}) == "201: 2, 801: 1"
     assert t.to_markdown().splitlines()[2].startswith("| rules | strategy | fuel l/100km (SOC-corrected, total/total) |")

@@ -26,11 +26,12 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._programs import cached_program
 from .._results import DPSolution
 from ..model._powertrain import Control, PowertrainState, battery_stage, candidate_count, drive_stage, engine_candidates
-from ..solvers._dp import Prefer, SplitModel, UniformGrid, dp_solve
+from ..solvers._dp import Prefer, SplitModel, UniformGrid, boundary_method, dp_solve
 from ._control import Thermal, admissible, demand_impossible
 from ._driveability import DecelerationRule, HighSpeedRule
 from ._vehicle_dp import choices_array, dp_controls, solve_in_chunks, solve_on_soc_grids
@@ -175,9 +176,50 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 201,
     strategy (so the optimum bounds every strategy under them); ``False``: no control there (a
     stricter problem, which may have no feasible path). Replay the controls with
     ``with_driveability(Replay(choice), rules)``."""
+    chain = dwell_rules(rules)
+    fill = _dwell_filler(params, cycles, chain, n_torques, bucket_steps, chunk, memory_mb, give_way, progress)
+    return solve_on_soc_grids(params, cycles, fill, n_soc=n_soc, soc_tolerance=soc_tolerance, boundary=boundary,
+                              refine_infeasible=refine_infeasible)
+
+
+def resolve_cycles_dwell(params, cycles: list, solution: DPSolution, which, rules=None, *, n_soc: int,
+                         soc_tolerance: float, n_torques: int = 41, bucket_steps: int = 1200, chunk: int = 4,
+                         boundary="level_set", memory_mb: float = 2048.0, give_way: bool = True,
+                         progress=None) -> DPSolution:
+    """``solution`` (of :func:`dp_solve_cycles_dwell` on ``cycles``) with the cycles ``which``
+    (indices) solved again on ``n_soc`` SOC nodes, the final SOC window ``soc_target +-
+    soc_tolerance`` kept (pass the tolerance the solution was solved with): a finer grid where
+    it is needed only. The other settings as :func:`dp_solve_cycles_dwell`'s; the rest of
+    ``solution`` is kept, ``soc_points`` says which grid each cycle was solved on."""
+    from ..cycles._cycles import check_time_step
+
+    which = np.unique(np.asarray(which, dtype=np.int64).reshape(-1))
+    if len(solution.choice) != len(cycles):
+        raise ValueError(f"solution has {len(solution.choice)} cycle(s), cycles {len(cycles)}; allowed: the cycles "
+                         "the solution was solved on")
+    if which.size and not (0 <= which.min() and which.max() < len(cycles)):
+        raise ValueError(f"which {which.tolist()}; allowed: indices in [0, {len(cycles)})")
+    if not (isinstance(n_soc, (int, np.integer)) and n_soc >= 2):
+        raise ValueError(f"n_soc {n_soc!r}; allowed: an integer >= 2")
+    if not soc_tolerance >= 0:
+        raise ValueError(f"soc_tolerance {soc_tolerance!r}; allowed: a number >= 0")
+    out = dict(choice=list(solution.choice), fuel=np.array(solution.fuel, float),
+               feasible=np.array(solution.feasible, bool), soc_final=np.array(solution.soc_final, float),
+               soc_points=np.array(solution.soc_points))
+    if which.size:
+        check_time_step(cycles, params)
+        fill = _dwell_filler(params, cycles, dwell_rules(rules), n_torques, bucket_steps, chunk, memory_mb, give_way,
+                             progress)
+        fill(out, which, int(n_soc), soc_tolerance, boundary_method(boundary))
+        out["soc_points"][which] = n_soc
+    return DPSolution(**out)
+
+
+def _dwell_filler(params, cycles, chain, n_torques, bucket_steps, chunk, memory_mb, give_way, progress):
+    """``fill(out, which, n_soc, soc_tolerance, boundary)`` of :func:`solve_on_soc_grids` for the DP
+    under the rules ``chain`` (:func:`dwell_rules`)."""
     from .._limits import check_memory, dp_memory_bytes
 
-    chain = dwell_rules(rules)
     n_hold = hold_steps(chain["MinimumDwell"].min_dwell, params.time_step)
 
     def fill(out, which, n, tolerance, method):
@@ -197,8 +239,7 @@ def dp_solve_cycles_dwell(params, cycles: list, rules=None, *, n_soc: int = 201,
 
         solve_in_chunks(out, cycles, which, solve, bucket_steps, chunk, memory_mb, progress)
 
-    return solve_on_soc_grids(params, cycles, fill, n_soc=n_soc, soc_tolerance=soc_tolerance, boundary=boundary,
-                              refine_infeasible=refine_infeasible)
+    return fill
 
 
 def replay_under_rules(solution: DPSolution, rules, n_torques: int = 41):

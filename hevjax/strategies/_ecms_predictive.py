@@ -34,7 +34,6 @@ from ..model._powertrain import (
     evaluate_candidates,
     full_torque_candidates,
     grid_demand,
-    soc_derivative_current,
 )
 from ._control import (FREE, OFF, ON, AbstractController, EngineConstraint, admissible, constrained_minimum,
                        demand_impossible)
@@ -79,7 +78,9 @@ def _node_costs(params, grid, factor, n_torques):
     Where a state has no admissible candidate it takes the other state's cost (the rules'
     overrides let the engine change there); where neither has, 0 (no preference)."""
     full = full_torque_candidates(n_torques)
-    dt, lhv = params.time_step, params.fuel_lhv
+    # ECMS's own H at each factor of the table (k_p = 0, psi = 0: H is fuel + s * chemical fuel)
+    hamiltonian = ECMS(s0=factor[:, None], kp=jnp.zeros((), factor.dtype), psi=jnp.zeros((), factor.dtype),
+                       n_torques=n_torques)
 
     def at_va(v, a):
         d = grid_demand(params, v, a)
@@ -89,8 +90,7 @@ def _node_costs(params, grid, factor, n_torques):
         def at_x(x):
             r = evaluate_candidates(params, PowertrainState(soc=x, engine_on=jnp.zeros((), bool)), controls, d)
             ok = admissible(r.status, full, impossible)
-            chem = r.open_circuit_voltage * soc_derivative_current(params.battery, r.battery_current) * dt / lhv
-            h = r.fuel[None, :] + factor[:, None] * chem[None, :]              # (ns, nu)
+            h = hamiltonian.equivalent_fuel(params, x, jnp.zeros((), bool), r, controls)  # (ns, nu)
             on = controls.engine_on[None, :]
             h_on = jnp.min(jnp.where(ok & on, h, jnp.inf), axis=-1)
             h_off = jnp.min(jnp.where(ok & ~on, h, jnp.inf), axis=-1)

@@ -290,13 +290,16 @@ def _regret_tables(st: Study, cal: StudyCalibration, rule_results: dict, jobs: d
     from . import _regret as regret
 
     sweep_rows, best, predictive = st.result(jobs["ecms-predictive"])
-    results = {}
-    for label, key in regret.REGRET_RULES:
-        r_sdp, r_ecms = rule_results[key]
-        results[label] = {"DP under the rules": st.result(jobs[label]), "SDP": r_sdp, "ECMS": r_ecms,
-                          "ecms-predictive": predictive[label]}
+    rivals, refined = {}, {}
+    for label, rules in regret.regret_rules(st):
+        r_sdp, r_ecms = rule_results[dict(regret.REGRET_RULES)[label]]
+        rivals[label] = {"SDP": r_sdp, "ECMS": r_ecms, "ecms-predictive": predictive[label]}
+        refined[label] = st.submit(regret.refined_optimum, st, rules, label, st.result(jobs[label]), rivals[label])
+    results = {label: {"DP under the rules": st.result(refined[label]), **rivals[label]} for label in rivals}
     psi, weight = best["psi"], best["lookahead_weight"]
-    title = (f"Regret under the driveability rules: the constrained DP ({regret.REGRET_SOC_POINTS} SOC nodes) "
+    finer = " and ".join(str(n) for n in regret.REGRET_REFINED_SOC_POINTS)
+    title = (f"Regret under the driveability rules: the constrained DP ({regret.REGRET_SOC_POINTS} SOC nodes; "
+             f"{finer} in turn on the cycles where a strategy is below it) "
              f"against SDP (beta {cal.dwell_sdp_beta:g}), ECMS (k_p {cal.dwell_ecms_kp:g}, psi "
              f"{cal.dwell_ecms_psi:g}) and ecms-predictive (k_p {cal.dwell_ecms_kp:g}, psi {psi:g}, "
              f"look-ahead weight {weight:g})")
