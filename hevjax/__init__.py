@@ -194,7 +194,10 @@ from .study._runs import (
     sweep,
 )
 from .model._interp import interp1d, interp2d
-from ._io import save_figure, write_atomic, write_json
+from ._io import save_figure, write_atomic, write_csv, write_json
+from ._provenance import provenance, spec_fingerprint
+from . import plot
+from .strategies._sdp import fingerprint
 from .model._data import read_engine_testpoints
 from . import _io
 from ._limits import memory_limit_gb

@@ -24,13 +24,32 @@ def _enable_x64():
     jax.config.update("jax_enable_x64", True)
 
 
+def _vehicle(args):
+    """The vehicle of ``--config`` (default: the study's), loaded once per command (its
+    fingerprint goes into the JSON's provenance)."""
+    if getattr(args, "_vehicle", None) is None:
+        from .model._params import load_vehicle
+
+        args._vehicle = load_vehicle(getattr(args, "config", None))
+    return args._vehicle
+
+
+def _provenance(args) -> dict:
+    """The JSON's ``provenance``: the version, and the fingerprints of the vehicle and the strategy
+    config where the command uses them (:func:`hevjax.provenance`)."""
+    from ._provenance import provenance
+    from .model._config import load_strategy_config
+
+    study = args.command == "reproduce"  # the study's shipped vehicle and strategies
+    uses_vehicle = study or hasattr(args, "config")
+    uses_strategies = study or hasattr(args, "strategy_config")
+    return provenance(params=_vehicle(args) if uses_vehicle else None,
+                      strategies=load_strategy_config(getattr(args, "strategy_config", None)) if uses_strategies
+                      else None)
+
+
 def _run_strategies(args, names, default_cycles):
-    from .model._params import load_vehicle
-    from .study._runs import add_gains, build_strategy, run_strategy
-
-    import time
-
-    from .study._runs import strategy_names
+    from .study._runs import add_gains, strategy_names
 
     log = _log(args)
     bad = [n for n in names if n not in strategy_names()]
@@ -39,8 +58,14 @@ def _run_strategies(args, names, default_cycles):
     _check_outputs(args, cache=("sdp" in names and getattr(args, "map", None) is None) or "sdp-mlp" in names)
     if getattr(args, "map", None) is not None and not os.path.isfile(args.map):
         raise ValueError(f"--map {args.map!r}: no such file; allowed: an SDP map written by 'hevjax sdp solve'")
-    params = load_vehicle(args.config)
+    params = _vehicle(args)
     cycles = _load_cycles(args, params, default_cycles)
+    if getattr(args, "plot_cycle", None) is not None:
+        if not args.plot:
+            raise ValueError(f"--plot-cycle {args.plot_cycle!r} without --plot; allowed: with --plot FILE.png")
+        if args.plot_cycle not in [c.name for c in cycles]:
+            raise ValueError(f"--plot-cycle {args.plot_cycle!r}; allowed: a cycle of the run: "
+                             + ", ".join(c.name for c in cycles[:8]) + (", ..." if len(cycles) > 8 else ""))
     if getattr(args, "map", None) is not None:
         from .strategies._sdp import load_sdp_map
 
@@ -50,29 +75,99 @@ def _run_strategies(args, names, default_cycles):
     if "thermal" not in run:
         run.append("thermal")  # the baseline of the gain
     log(f"hevjax: {len(cycles)} cycle(s), {steps} steps; strategies: {', '.join(names)}")
-    results = {}
-    for i, name in enumerate(run):
-        tag = f"  [{i + 1}/{len(run)}] {name}"
-        t0 = time.perf_counter()
-        if name in ("pmp", "dp", "ecms"):
-            log(f"{tag}: solving off-line ({'s0 from PMP on the reference cycles' if name == 'ecms' else 'the cycles'};"
-                " compiling on first use) ...")
-        if name == "sdp":
-            log(f"{tag}: the SDP map (solved on first use, about a minute, then cached) ...")
-        if name == "sdp-mlp":
-            log(f"{tag}: the MLP policy (map solved and network fitted on first use, about two minutes, "
-                "then cached) ...")
-        ctrl, per_cycle, info = build_strategy(
-            name, params, cycles, args.strategy_config, sdp_map=getattr(args, "map", None),
-            progress=lambda *a, tag=tag: log(f"{tag}: ... {'/'.join(str(x) for x in a)}"))
-        log(f"{tag}: simulating ...")
-        results[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle,
-                                     info=info).annotate(wall_s=time.perf_counter() - t0)
-        log(f"  [{i + 1}/{len(run)}] {name}: {_num(results[name]['fuel_l_per_100km_corrected'], 0, 3)} l/100 km "
-            f"(corrected) in {results[name]['wall_s']:.1f} s"
-            + ("" if results[name]["feasible"] else f"; INFEASIBLE on {len(results[name]['infeasible_cycles'])} cycle(s)"))
+    results, controllers = {}, {}
+    with _reporter(args).bar(f"{len(run)} strategies", total=len(run), unit="strategy", leave=True) as outer:
+        for i, name in enumerate(run):
+            _run_one(args, params, cycles, name, f"  [{i + 1}/{len(run)}] {name}", results, controllers)
+            outer.update(i + 1)
     add_gains(results)
+    _write_csv(args, [results[n] for n in names])
+    if getattr(args, "plot", None):
+        _plot_run(args, params, cycles, {n: controllers[n] for n in names})
     return params, cycles, {n: results[n] for n in names}
+
+
+# what a strategy's off-line phase counts (its bar)
+OFFLINE_WORK = {"pmp": "co-state bisection steps", "dp": "cycles solved", "dp-dwell": "cycles solved",
+                "sdp": "policy iterations", "sdp-mlp": "map and network", "ecms": "s0 by PMP, bisection steps",
+                "ecms-predictive": "s0 by PMP, bisection steps"}
+
+
+def _run_one(args, params, cycles, name, tag, results, controllers) -> None:
+    """One strategy of :func:`_run_strategies`: built (its off-line work under a bar), simulated."""
+    import time
+
+    from .study._runs import build_strategy, run_strategy
+
+    log = _log(args)
+    t0 = time.perf_counter()
+    if name in ("pmp", "dp", "ecms"):
+        log(f"{tag}: solving off-line ({'s0 from PMP on the reference cycles' if name == 'ecms' else 'the cycles'};"
+            " compiling on first use) ...")
+    if name == "sdp":
+        log(f"{tag}: the SDP map (solved on first use, about a minute, then cached) ...")
+    if name == "sdp-mlp":
+        log(f"{tag}: the MLP policy (map solved and network fitted on first use, about two minutes, "
+            "then cached) ...")
+    work = _reporter(args).bar(f"{name}: {OFFLINE_WORK[name]}") if name in OFFLINE_WORK else None
+    try:
+        ctrl, per_cycle, info = build_strategy(name, params, cycles, args.strategy_config,
+                                               sdp_map=getattr(args, "map", None),
+                                               progress=None if work is None else work.feed)
+    finally:
+        if work is not None:
+            work.close()
+    log(f"{tag}: simulating ...")
+    controllers[name] = (ctrl, per_cycle)
+    results[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle,
+                                 info=info).annotate(wall_s=time.perf_counter() - t0)
+    r = results[name]
+    log(f"{tag}: {_num(r['fuel_l_per_100km_corrected'], 0, 3)} l/100 km (corrected) in {r['wall_s']:.1f} s"
+        + ("" if r["feasible"] else f"; INFEASIBLE on {len(r['infeasible_cycles'])} cycle(s)"))
+
+
+def _write_csv(args, summaries) -> None:
+    """``--csv``: one row per (strategy or setting, cycle) of the :class:`hevjax.StrategySummary`
+    objects ``summaries`` (:meth:`~hevjax.StrategySummary.to_records`)."""
+    if getattr(args, "csv", None):
+        from ._io import write_csv
+
+        write_csv(args.csv, [r for s in summaries for r in s.to_records()])
+        _log(args)(f"hevjax: {sum(len(s.per_cycle) for s in summaries)} row(s) written to {args.csv}")
+
+
+def _points_path(path: str) -> str:
+    """The operating-point figure beside ``--plot FILE.png``: ``FILE_points.png``."""
+    stem, ext = os.path.splitext(path)
+    return f"{stem}_points{ext or '.png'}"
+
+
+def _plot_run(args, params, cycles, controllers: dict) -> None:
+    """``--plot``: the strategies on one cycle (``--plot-cycle``, default the first), simulated
+    again with their trajectories: :func:`hevjax.plot.trajectory` to ``--plot`` and
+    :func:`hevjax.plot.operating_points` beside it."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import plot
+    from ._io import save_figure
+    from ._simulate import simulate, simulate_per_cycle
+    from .cycles._cycles import batch_cycles
+
+    names = [c.name for c in cycles]
+    i = 0 if args.plot_cycle is None else names.index(args.plot_cycle)
+    batch = batch_cycles([cycles[i]])
+    trajectories = {}
+    for name, (ctrl, per_cycle) in controllers.items():
+        if per_cycle:  # every array leaf carries the cycle axis: cycle i's
+            one = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[[i]]), ctrl)
+            trajectories[name] = simulate_per_cycle(params, one, batch, trajectory=True).trajectory
+        else:
+            trajectories[name] = simulate(params, ctrl, batch, trajectory=True).trajectory
+    save_figure(plot.trajectory(trajectories, cycles[i]), args.plot)
+    save_figure(plot.operating_points(trajectories, params, cycle=cycles[i]), _points_path(args.plot))
+    _log(args)(f"hevjax: plots of {cycles[i].name} written to {args.plot} and {_points_path(args.plot)}")
 
 
 # the per-cycle rows of simulate
@@ -135,7 +230,10 @@ def _check_outputs(args, cache: bool = False) -> None:
     from ._io import check_writable
 
     check_writable(getattr(args, "json", None), "--json")
+    check_writable(getattr(args, "csv", None), "--csv")
     check_writable(getattr(args, "plot", None), "--plot")
+    if getattr(args, "plot", None) and hasattr(args, "plot_cycle"):
+        check_writable(_points_path(args.plot), "--plot (its operating-point figure)")
     if cache:
         from ._cache import cache_dir
 
@@ -180,11 +278,12 @@ def _emit(args, payload: dict, *blocks) -> None:
     nothing else), then each block on standard output: a text, or ``(columns, rows)`` or
     ``(columns, rows, suffix)`` for a table of dict rows. A column is ``(heading, key, width, spec)``:
     ``spec`` a format spec (``None`` values print as ``-``), ``"<"`` for left-aligned text, or
-    ``"yes"`` for a yes/no flag; ``suffix(row)`` is appended to each row's line."""
+    ``"yes"`` for a yes/no flag; ``suffix(row)`` is appended to each row's line. The JSON begins
+    with ``provenance`` (:func:`_provenance`)."""
     from ._io import write_json
 
     if args.json:
-        write_json(args.json, payload)
+        write_json(args.json, {"provenance": _provenance(args), **payload})
     if args.json == "-":
         return
     for block in blocks:
@@ -222,7 +321,6 @@ GRADIENT_COLUMNS = (("evals", "strategy_evaluations", 5, "d"), ("wall s", "wall_
 
 
 def _calibrate(args) -> int:
-    from .model._params import load_vehicle
     from .study._runs import calibrate_ecms
 
     log = _log(args)
@@ -236,12 +334,13 @@ def _calibrate(args) -> int:
         return _calibrate_gradient(args, log)
     kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
     _check_outputs(args)
-    params = load_vehicle(args.config)
+    params = _vehicle(args)
     cycles = _load_cycles(args, params, "random100")
     log(f"hevjax calibrate ecms: {len(kps)} x {len(psis)} settings on {len(cycles)} cycle(s); "
         "s0 from PMP on the reference cycles unless --s0 ...")
-    results = calibrate_ecms(params, cycles, kps, psis, s0=args.s0,
-                             progress=lambda r, n: log(f"  sweep from initial SOC {r}/{n} done"))
+    with _reporter(args).bar(f"{len(kps) * len(psis)} settings: runs from each initial SOC", unit="run") as bar:
+        results = calibrate_ecms(params, cycles, kps, psis, s0=args.s0, progress=bar.feed)
+    _write_csv(args, results)
     _emit(args, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles), settings=results),
           ((("kp", "kp", 6, ".3g"), ("psi", "psi_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
            + CONSTRAINT_COLUMNS, results))
@@ -250,21 +349,22 @@ def _calibrate(args) -> int:
 
 def _calibrate_gradient(args, log) -> int:
     from .strategies._calibrate import calibrate_ecms_gradient
-    from .model._params import load_vehicle
 
     kps, psis = _floats(args.kp, "--kp"), _floats(args.psi, "--psi")
     if len(kps) != 1 or len(psis) != 1:
         raise ValueError(f"--method gradient takes one starting --kp and one --psi, got --kp {args.kp!r} --psi "
                          f"{args.psi!r}; allowed: single numbers (default: the study's k_p 1, psi 5e-4)")
     _check_outputs(args)
-    params = load_vehicle(args.config)
+    params = _vehicle(args)
     cycles = _load_cycles(args, params, "random100")
     log(f"hevjax calibrate ecms --method gradient: relaxed ECMS on {len(cycles)} cycle(s), start k_p {kps[0]:g}, "
         f"psi {psis[0]:g}; {args.outer_iterations} x {args.inner_steps} Adam steps")
-    r = calibrate_ecms_gradient(params, cycles, s0=args.s0, s0_reference=args.s0, kp=kps[0], psi=psis[0],
-                                outer_iterations=args.outer_iterations, inner_steps=args.inner_steps,
-                                learning_rate=args.learning_rate, progress=lambda m: log("  " + m))
+    with _reporter(args).bar("gradient steps", total=args.outer_iterations * args.inner_steps) as bar:
+        r = calibrate_ecms_gradient(params, cycles, s0=args.s0, s0_reference=args.s0, kp=kps[0], psi=psis[0],
+                                    outer_iterations=args.outer_iterations, inner_steps=args.inner_steps,
+                                    learning_rate=args.learning_rate, progress=_gradient_feed(bar))
     e = r.exact
+    _write_csv(args, [e])
     out = dict(method="gradient", vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles),
                s0=r.s0, kp=r.kp, psi_kg_per_event=r.psi, gradient_evaluations=r.gradient_evaluations,
                exact_evaluations=r.exact_evaluations,
@@ -276,25 +376,38 @@ def _calibrate_gradient(args, log) -> int:
     return 0
 
 
+def _gradient_feed(bar):
+    """A gradient calibration's messages on its bar: a step moves it, the others are its detail
+    (the total grows where a restoration adds steps)."""
+    def feed(msg: str):
+        if msg.startswith("step "):
+            bar.update(int(msg.split()[1].rstrip(":")), detail=msg)
+        else:
+            bar.note(msg)
+
+    return feed
+
+
 def _calibrate_heuristic(args) -> int:
     from .strategies._calibrate import calibrate_heuristic_gradient
     from .strategies._control import Heuristic
-    from .model._params import load_vehicle
 
     log = _log(args)
     _positive(args.s0, "--s0")
     _check_outputs(args)
-    params = load_vehicle(args.config)
+    params = _vehicle(args)
     cycles = _load_cycles(args, params, "random100")
     start = Heuristic.from_config(args.strategy_config)
     log(f"hevjax calibrate heuristic: relaxed rule-based strategy on {len(cycles)} cycle(s), start soc_low "
         f"{float(start.soc_low):g}, soc_high {float(start.soc_high):g}, engine_min_power "
         f"{float(start.engine_min_power):g} W, acceleration_max {float(start.acceleration_max):g} m/s2; "
         f"{args.outer_iterations} x {args.inner_steps} Adam steps")
-    r = calibrate_heuristic_gradient(params, cycles, start=start, s0_reference=args.s0,
-                                     outer_iterations=args.outer_iterations, inner_steps=args.inner_steps,
-                                     learning_rate=args.learning_rate, progress=lambda m: log("  " + m))
+    with _reporter(args).bar("gradient steps", total=args.outer_iterations * args.inner_steps) as bar:
+        r = calibrate_heuristic_gradient(params, cycles, start=start, s0_reference=args.s0,
+                                         outer_iterations=args.outer_iterations, inner_steps=args.inner_steps,
+                                         learning_rate=args.learning_rate, progress=_gradient_feed(bar))
     e = r.exact
+    _write_csv(args, [e])
     out = dict(method="gradient", strategy="heuristic", vehicle=str(args.config or "scenic (shipped)"),
                cycles=len(cycles), parameters=r.parameters, gradient_evaluations=r.gradient_evaluations,
                runs_per_gradient=r.runs_per_gradient, exact_evaluations=r.exact_evaluations,
@@ -310,19 +423,19 @@ def _calibrate_heuristic(args) -> int:
 
 def _calibrate_sdp(args) -> int:
     from .model._config import load_strategy_config
-    from .model._params import load_vehicle
     from .study._runs import calibrate_sdp
 
     log = _log(args)
     alphas, betas = _floats(args.alpha, "--alpha"), _floats(args.beta, "--beta")
     _check_outputs(args)
-    params = load_vehicle(args.config)
+    params = _vehicle(args)
     cycles = _load_cycles(args, params, "random100")
     spec = load_strategy_config(args.strategy_config).sdp
     log(f"hevjax calibrate sdp: {len(alphas)} x {len(betas)} maps (about 15 s each after the first), "
         f"then one sweep on {len(cycles)} cycle(s) ...")
-    results = calibrate_sdp(params, cycles, alphas, betas, spec=spec,
-                            progress=lambda what, i, n: log(f"  {what} {i}/{n} done"))
+    with _reporter(args).bar("maps, then sweep runs") as bar:
+        results = calibrate_sdp(params, cycles, alphas, betas, spec=spec, progress=bar.feed)
+    _write_csv(args, results)
     _emit(args, dict(vehicle=str(args.config or "scenic (shipped)"), cycles=len(cycles), settings=results),
           ((("alpha", "alpha", 6, ".3g"), ("beta", "beta_kg_per_event", 8, ".2g")) + FUEL_COLUMNS + SOC_COLUMNS
            + CONSTRAINT_COLUMNS, results))
@@ -339,7 +452,8 @@ def _reproduce(args) -> int:
     _check_outputs(args, cache=True)
     log(f"hevjax reproduce: the study on random100 -> {args.out} (about 9 minutes on 2 cores"
         + ("; the regret table about 45 more)" if args.regret else ")"))
-    out = reproduce(args.out, progress=log, regret=args.regret)
+    out = reproduce(args.out, progress=log, regret=args.regret, counter=_reporter(args).count)
+    _reporter(args).close()
     def row(r):  # a strategy's two averages ("-": undefined, e.g. an optimum with an infeasible cycle)
         name = f"{r['rules']}: {r['strategy']}" if "rules" in r else r["strategy"]
         return f"{name} {_num(r['fuel_l_per_100km'], 0, 3)} ({_num(r['fuel_l_per_100km_cycle_mean'], 0, 3)})"
@@ -368,13 +482,18 @@ def check_interrupt() -> None:
         raise KeyboardInterrupt
 
 
-def _log(args):
-    def log(msg):
-        check_interrupt()
-        if not getattr(args, "quiet", False):
-            print(msg, file=sys.stderr, flush=True)
+def _reporter(args):
+    """The command's :class:`hevjax._progress.Reporter` (bars on a terminal; ``--quiet``: nothing)."""
+    if getattr(args, "_reporter", None) is None:
+        from ._progress import Reporter
 
-    return log
+        args._reporter = Reporter(quiet=getattr(args, "quiet", False), check=check_interrupt)
+    return args._reporter
+
+
+def _log(args):
+    """A phase line on stderr (checks for an interrupt first; nothing with ``--quiet``)."""
+    return _reporter(args).line
 
 
 def _cycles_list(args) -> int:
@@ -393,7 +512,7 @@ def _print_stats(args, cycles) -> int:
     from .cycles._cycles import cycle_statistics
 
     rows = {c.name: cycle_statistics(c) for c in cycles}
-    _emit(args, rows, (STATS_COLUMNS, [dict(r, name=name) for name, r in rows.items()]))
+    _emit(args, {"cycles": rows}, (STATS_COLUMNS, [dict(r, name=name) for name, r in rows.items()]))
     return 0
 
 
@@ -407,7 +526,7 @@ def _cycles_show(args) -> int:
         return _print_stats(args, cycles)
     cycle = cycles[0]
     stats = cycle_statistics(cycle)
-    _emit(args, {cycle.name: stats}, cycle.name, *_key_lines(stats, "  {key:24s} {value:.4g}", "  {key:24s} {value}"))
+    _emit(args, {"cycles": {cycle.name: stats}}, cycle.name, *_key_lines(stats, "  {key:24s} {value:.4g}", "  {key:24s} {value}"))
     if args.plot:
         import io
 
@@ -445,11 +564,12 @@ def _cycles_generate(args) -> int:
     model = load_driver_model(args.model) if args.model else reference_driver_model()
     mix = {args.kind: args.n} if args.kind != "all" else None
     log(f"hevjax cycles generate: {args.n} cycles, seed {args.seed}, kinds {args.kind}")
-    cycles, kinds = generate_cycles(model, args.n, seed=args.seed, mix=mix, criteria=random100_criteria(),
-                                    progress=lambda r, got, total: log(f"  round {r}: {got}/{total} cycles"))
+    with _reporter(args).bar("cycles accepted", total=args.n, unit="cycle") as bar:
+        cycles, kinds = generate_cycles(model, args.n, seed=args.seed, mix=mix, criteria=random100_criteria(),
+                                        progress=lambda r, got, total: bar.update(got, total, detail=f"round {r}"))
     write_cycle_set(args.out, cycles, kinds, seed=args.seed)
     log(f"hevjax cycles generate: wrote {len(cycles)} cycles and index.csv to {args.out}")
-    _emit(args, {c.name: k for c, k in zip(cycles, kinds)})
+    _emit(args, {"kinds": {c.name: k for c, k in zip(cycles, kinds)}})
     return 0
 
 
@@ -475,7 +595,6 @@ def _sdp_solve(args) -> int:
 
     from .model._config import load_strategy_config
     from .cycles._markov import load_driver_model
-    from .model._params import load_vehicle
     from .solvers._policy_iteration import PIResult, result_code
     from .strategies._sdp import save_sdp_map, sdp_grid, sdp_solve
 
@@ -489,7 +608,7 @@ def _sdp_solve(args) -> int:
     beta = spec.beta if args.beta is None else args.beta
     if args.soc_points is not None and args.soc_points < 3:
         raise ValueError(f"--soc-points {args.soc_points}; allowed: an integer >= 3")
-    params = load_vehicle(args.config)
+    params = _vehicle(args)
     model = load_driver_model(args.model) if args.model else None
     grid = sdp_grid(params, n_soc=spec.soc_points if args.soc_points is None else args.soc_points,
                     speed_step=spec.speed_step,
@@ -498,10 +617,9 @@ def _sdp_solve(args) -> int:
         f"alpha {alpha:g}, beta {beta:g} (compiling, then policy iteration) ...")
     t0 = time.perf_counter()
 
-    def progress(it, improvement):
-        log(f"  policy iteration {int(it)}: cost improvement {float(improvement):.3e} kg")
-
-    m, info = sdp_solve(params, model, grid, alpha=alpha, beta=beta, n_torques=spec.torques, progress=progress)
+    with _reporter(args).bar("policy iterations", unit="iteration") as bar:
+        m, info = sdp_solve(params, model, grid, alpha=alpha, beta=beta, n_torques=spec.torques,
+                            progress=lambda it, imp: bar.update(int(it), detail=f"cost improvement {float(imp):.2e} kg"))
     save_sdp_map(m, args.out)
     summary = dict(out=str(args.out), result=PIResult[m.result], iterations=int(m.iterations),
                    improvement_history=[float(x) for x in m.improvement_history[: int(m.iterations)]],
@@ -547,11 +665,19 @@ def _shared_options() -> dict:
                                                                                     "coordinates)")),
         "model": (("--model",), dict(default=None, help="driver model file (from 'hevjax cycles model'; default: fitted on the shipped cycles)")),
         "out": (("--out",), dict(required=True, help="output path")),
+        "csv": (("--csv",), dict(default=None, metavar="FILE", help="write one row per (strategy or setting, cycle) "
+                                 "with every per-cycle figure as CSV to FILE")),
+        "plot": (("--plot",), dict(default=None, metavar="FILE.png", help="a PNG of one cycle (speed, SOC, engine "
+                                   "state, torques; a row per strategy) and FILE_points.png (engine points on the "
+                                   "BSFC map)")),
+        "plot_cycle": (("--plot-cycle",), dict(default=None, metavar="NAME", help="the cycle of --plot (default: "
+                                               "the first)")),
     }
 
 
-RUN = ("cycles", "config", "strategy_config", "json", "quiet", "map", "resample", "strict", "allow_infeasible")
-SWEEP = ("cycles", "config", "json", "quiet", "resample", "strict")
+RUN = ("cycles", "config", "strategy_config", "json", "csv", "plot", "plot_cycle", "quiet", "map", "resample", "strict",
+       "allow_infeasible")
+SWEEP = ("cycles", "config", "json", "csv", "quiet", "resample", "strict")
 
 
 def _commands() -> tuple:
@@ -641,7 +767,10 @@ def _add_option(parser, shared: dict, entry) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The ``hevjax`` parser, built from :func:`_commands` and :func:`_shared_options` (the help cannot
     drift from what the commands do: the defaults are read from the package)."""
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="hevjax", description="Energy management of parallel hybrids, in JAX.")
+    parser.add_argument("--version", action="version", version=f"hevjax {__version__}")
     parser.add_argument("--no-compilation-cache", action="store_true",
                         help="compile without JAX's persistent compilation cache (default: on, in the hevjax cache "
                              "folder; also HEVJAX_COMPILATION_CACHE=0)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -77,6 +78,21 @@ def write_json(path: "str | os.PathLike", data) -> None:
         print(text, end="")
     else:
         write_atomic(path, text)
+
+
+def write_csv(path: "str | os.PathLike", records: list) -> None:
+    """``records`` (dicts) as CSV to ``path``, atomically: a header of every key in first-seen
+    order, one line per record (a key a record lacks: empty). Floats as Python prints them
+    (``repr``: read back exactly), ``None`` as empty, booleans as ``True``/``False``."""
+    import csv
+
+    columns = list(dict.fromkeys(k for r in records for k in r))
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(columns)
+    for r in records:
+        w.writerow(["" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float) else r[k]) for k in columns])
+    write_atomic(path, buf.getvalue())
 
 
 def save_figure(fig, path: "str | os.PathLike", dpi: int = 150) -> None:

@@ -203,12 +203,40 @@ class StrategySummary(Result):
         except KeyError:
             raise KeyError(f"StrategySummary has no figure {key!r}; figures: {list(self._view)}") from None
 
+    def to_records(self) -> list[dict]:
+        """One flat dict per cycle, for a CSV, pandas or R (no pandas needed): ``strategy``,
+        ``cycle``, the scalar settings (``kp``, ``alpha``, ...; a setting with one value per cycle
+        gives the cycle's), then every figure of the cycle's ``per_cycle`` row (units in the
+        names, as in the JSON); nested figures as ``group.key``, lists joined by ``"; "``."""
+        n = len(self.per_cycle)
+        settings = {}
+        for k, v in {**self.settings, **self.notes}.items():
+            if v is None or isinstance(v, (bool, int, float, str)):
+                settings[k] = lambda i, v=v: v
+            elif isinstance(v, (list, tuple)) and len(v) == n and all(
+                    x is None or isinstance(x, (bool, int, float, str)) for x in v):
+                settings[k] = lambda i, v=v: v[i]
+        return [{"strategy": self.strategy, "cycle": name, **{k: f(i) for k, f in settings.items()},
+                 **_flat(row)} for i, (name, row) in enumerate(self.per_cycle.items())]
+
     def annotate(self, **values) -> "StrategySummary":
         """A copy with ``soc_window_ok``, ``final_soc_ok`` or ``wall_s`` set, and any other
         figure added to ``notes``."""
         fields = {k: v for k, v in values.items() if k in _UNSET_WHEN_NONE}
         notes = {k: v for k, v in values.items() if k not in _UNSET_WHEN_NONE}
         return dataclasses.replace(self, **fields, notes={**self.notes, **notes} if notes else self.notes)
+
+
+def _flat(row: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in row.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        elif isinstance(v, (list, tuple)):
+            out[prefix + k] = "; ".join(str(x) for x in v)
+        else:
+            out[prefix + k] = v
+    return out
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -230,6 +230,8 @@ def test_random100_regenerates_bit_for_bit(random100):
 def test_cli_cycles_list_and_show(tmp_path, capsys):
     assert main(["cycles", "list", "--json", str(tmp_path / "l.json")]) == 0
     data = json.loads((tmp_path / "l.json").read_text())
+    assert data["provenance"]["hevjax_version"] == hevjax.__version__
+    data = data["cycles"]
     assert set(data) == set(hevjax.shipped_cycles())
     assert {"duration_s", "distance_km", "mean_speed_kmh", "max_speed_kmh", "stop_share"} <= set(data["nedc"])
     png = tmp_path / "nedc.png"

@@ -142,7 +142,8 @@ def test_the_regret_optimum_is_refined_where_a_strategy_is_below_it(params, pull
     monkeypatch.setattr(regret, "REGRET_SOC_POINTS", 11)
     monkeypatch.setattr(regret, "REGRET_REFINED_SOC_POINTS", (21, 41))
     st = types.SimpleNamespace(params=params, cycles=[pull_away, hevjax.Cycle("slow", 0.5 * pull_away.speed,
-                                                                               pull_away.slope)], log=lambda m: None)
+                                                                               pull_away.slope)], log=lambda m: None,
+                               count=lambda *a: None)
     rules = _rules(3.0)
     solved = regret.constrained_optimum(st, rules, "3 s dwell")
     summary, r = solved

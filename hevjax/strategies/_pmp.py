@@ -12,6 +12,8 @@ with the demand unmet (counted, as for every strategy).
 
 from __future__ import annotations
 
+import threading
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -92,7 +94,8 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
 
     ``candidates``: see :class:`PMP`. ``threads``: the length buckets' bisections run side by side
     on this many threads (:func:`hevjax.map_buckets`; default one per CPU core; the result does
-    not depend on it). ``progress(bucket, iteration)`` may be called from those threads.
+    not depend on it). ``progress(done, total)``: bisection steps done over all buckets (of
+    ``total`` = buckets x ``iterations``), called from those threads.
     ``pack``: the cycles laid end to end in lanes (:func:`hevjax.pack_cycles`, one part per thread)
     instead of length buckets of ``bucket_steps``.
 
@@ -111,10 +114,10 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
         buckets = pack_cycles(cycles, parts=bucket_threads(len(cycles), threads))
     else:
         buckets = length_buckets(cycles, bucket_steps)
-    number = {int(idx[0]): b for b, (idx, _) in enumerate(buckets)}
+    steps = dict(done=0, total=len(buckets) * iterations, lock=threading.Lock())
 
     def bisect(idx, batch):  # one bucket's bisection (the buckets run side by side: map_buckets)
-        b, m = number[int(idx[0])], len(idx)
+        m = len(idx)
         extra = batch.n_steps.shape[0] - m  # a packed part's unused padding cycles
 
         def run(values):
@@ -136,7 +139,10 @@ def pmp_solve(params, cycles: list, *, n_torques: int = 41, iterations: int = 16
             hi = np.where(above, hi, mid)
             x_hi = np.where(above, x_hi, x_mid)
             if progress is not None:
-                progress(b, it)
+                with steps["lock"]:
+                    steps["done"] += 1
+                    done = steps["done"]
+                progress(done, steps["total"])
         pick_lo = np.abs(x_lo - target) <= np.abs(x_hi - target)
         return np.where(pick_lo, lo, hi), np.where(pick_lo, x_lo, x_hi), ok
 

@@ -60,9 +60,11 @@ class Study:
     """The study's inputs, its worker pool and the SDP maps solved so far (one run of
     :func:`reproduce`, or of a report calling its phases). ``cycles``: default random100;
     ``grid``: the SDP grid, default that of the shipped strategy config; ``progress``: a
-    callable taking a line, or ``None``. :meth:`close` ends the worker pool."""
+    callable taking a line, or ``None``; ``counter``: ``counter(task, done, total)`` for the
+    counts inside a phase (maps solved, DP cycles), default a line each through ``progress``.
+    :meth:`close` ends the worker pool."""
 
-    def __init__(self, progress=print, *, cycles=None, grid=None):
+    def __init__(self, progress=print, *, cycles=None, grid=None, counter=None):
         from ..model._config import load_strategy_config
         from ..cycles._cycles import load_random100
         from ..cycles._generate import reference_driver_model
@@ -71,6 +73,7 @@ class Study:
 
         self.t_start = time.perf_counter()
         self.progress = progress
+        self.counter = counter
         self.params = load_vehicle()
         self.cycles = load_random100() if cycles is None else list(cycles)
         self.model = reference_driver_model()
@@ -89,6 +92,13 @@ class Study:
     def log(self, msg):
         if self.progress is not None:
             self.progress(f"[{time.perf_counter() - self.t_start:6.0f} s] {msg}")
+
+    def count(self, task: str, done: int, total: int) -> None:
+        """``done`` of ``total`` of ``task`` (a count inside a phase)."""
+        if self.counter is not None:
+            self.counter(task, done, total)
+        else:
+            self.log(f"  {task} {done}/{total}")
 
     def close(self):
         self.pool.shutdown()
@@ -127,7 +137,7 @@ class Study:
             t = time.perf_counter()
             ms, _ = sdp_solve(self.params, self.model, self.grid, alpha=[a for a, _ in todo],
                               beta=[b for _, b in todo], n_torques=self.spec.sdp.torques,
-                              progress=lambda i, n: self.log(f"  {label}: map {i}/{n}"))
+                              progress=lambda i, n: self.count(f"{label}: map", i, n))
             self.maps.update(dict(zip(todo, ms)))
             self.log(f"  {label}: {len(todo)} maps in {time.perf_counter() - t:.0f} s, results "
                      f"{sorted({result_code(m.result) for m in ms})} (0 = converged)")
@@ -447,14 +457,14 @@ def _calibrate(st: Study):
     return cal, found
 
 
-def reproduce(out_dir, *, progress=print, regret: bool = False) -> dict:
+def reproduce(out_dir, *, progress=print, regret: bool = False, counter=None) -> dict:
     """Run the study; returns the tables (rows), the calibration and the wall time (also written
     under ``out_dir``: ``table_*.json|md``, ``calibration.json``, ``figures/*.png``). ``regret``:
     also ``table_regret`` and ``table_predictive_sweep`` (:mod:`hevjax.study._regret`: the DP under
     the driveability rules on every cycle, the longest phase by far)."""
     fig_dir = os.path.join(out_dir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
-    st = Study(progress)
+    st = Study(progress, counter=counter)
     cal, f = _calibrate(st)
     st.log("tables 3.1, 3.2, 4.1, 4.2 ...")
     out = _chapter_3_tables(f["res"], f["sdp_free"], f["sdp_cal"], f["ecms_free"], f["ecms_cal"], f["beta_rows"],

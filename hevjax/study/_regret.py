@@ -81,10 +81,7 @@ def constrained_optimum(st, rules, label):
 
 
 def _dp_progress(st, label):
-    def progress(*a):
-        st.log(f"  DP under the rules ({label}): " + "/".join(str(x) for x in a))
-
-    return progress
+    return lambda done, total: st.count(f"DP under the rules ({label}): cycles", done, total)
 
 
 def _replayed(st, rules, label, r):

@@ -97,7 +97,7 @@ def _ecms(params, cycles, strategy_config, progress):
     from ..model._config import load_strategy_config
 
     e = load_strategy_config(strategy_config).ecms
-    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params)[0]
+    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params, progress=progress)[0]
     ctrl = ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(e.kp), psi=jnp.asarray(e.psi), n_torques=e.torques)
     return ctrl, False, dict(s0=s0, s0_source="auto: mean PMP factor, reference cycles" if e.s0 is None else "config",
                              kp=e.kp, psi_kg_per_event=e.psi)
@@ -109,7 +109,7 @@ def _ecms_predictive(params, cycles, strategy_config, progress):
     from ..strategies._ecms_predictive import PredictiveECMS
 
     e = load_strategy_config(strategy_config).ecms_predictive
-    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params)[0]
+    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params, progress=progress)[0]
     table, path, cached = cached_lookahead_table(params, horizon_s=e.horizon_s)
     f = jnp.asarray
     ctrl = PredictiveECMS(s0=f(s0), kp=f(e.kp), psi=f(e.psi), lookahead_weight=f(e.lookahead_weight), table=table,
