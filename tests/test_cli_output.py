@@ -53,6 +53,16 @@ def test_quiet_prints_nothing_on_stderr(capsys, monkeypatch):
     assert capsys.readouterr().err == ""
 
 
+def test_the_command_draws_its_bars_where_asked(capsys, monkeypatch):
+    """``HEVJAX_PROGRESS=bars`` (as on a terminal): the bar over the strategies, with its total
+    and the elapsed and remaining time, and the phase lines printed above it."""
+    monkeypatch.setenv("HEVJAX_PROGRESS", "bars")
+    assert main(["simulate", "--strategy", "heuristic", "--cycles", "nedc"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"2 strategies: 100%.*2/2 \[\d\d:\d\d<\d\d:\d\d", err)
+    assert "[1/2] heuristic: simulating ...\n" in err
+
+
 def test_on_a_terminal_a_bar_per_phase_shows_its_total_and_the_time_left():
     from hevjax._progress import Reporter
 
