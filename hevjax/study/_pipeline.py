@@ -457,15 +457,23 @@ def _calibrate(st: Study):
     return cal, found
 
 
+STAGES = "the study's stages"  # the counter of reproduce's stages (a bar in the command)
+
+
 def reproduce(out_dir, *, progress=print, regret: bool = False, counter=None) -> dict:
     """Run the study; returns the tables (rows), the calibration and the wall time (also written
     under ``out_dir``: ``table_*.json|md``, ``calibration.json``, ``figures/*.png``). ``regret``:
     also ``table_regret`` and ``table_predictive_sweep`` (:mod:`hevjax.study._regret`: the DP under
-    the driveability rules on every cycle, the longest phase by far)."""
+    the driveability rules on every cycle, the longest phase by far). ``progress``: the phase
+    lines; ``counter(task, done, total)``: the counts inside them and of the stages (``STAGES``;
+    default: lines through ``progress``), see :class:`Study`."""
     fig_dir = os.path.join(out_dir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
     st = Study(progress, counter=counter)
+    stages = 4 + regret  # calibration, tables 3.1-4.2, tables 4.3-4.6, (regret,) figures
+    st.count(STAGES, 0, stages)
     cal, f = _calibrate(st)
+    st.count(STAGES, 1, stages)
     st.log("tables 3.1, 3.2, 4.1, 4.2 ...")
     out = _chapter_3_tables(f["res"], f["sdp_free"], f["sdp_cal"], f["ecms_free"], f["ecms_cal"], f["beta_rows"],
                             f["grid"].table, cal.ecms_kp)
@@ -476,11 +484,14 @@ def reproduce(out_dir, *, progress=print, regret: bool = False, counter=None) ->
     regret_jobs = _regret_jobs(st, cal) if regret else None
     rule_jobs = _rule_jobs(st, cal)
     trajectory_jobs = _trajectory_jobs(st, cal)
+    st.count(STAGES, 2, stages)
     rule_results = {key: tuple(st.result(j) for j in jobs) for key, jobs in rule_jobs.items()}
     out.update(_rule_tables(f["res"], cal, rule_results))
+    st.count(STAGES, 3, stages)
     if regret:
         st.log("the regret table (the optimum under the rules, ecms-predictive) ...")
         out.update(_regret_tables(st, cal, rule_results, regret_jobs))
+        st.count(STAGES, 4, stages)
     tables.write_tables(out_dir, out)
     write_json(os.path.join(out_dir, "calibration.json"), cal.to_json())
     st.log("figures ...")
@@ -488,6 +499,7 @@ def reproduce(out_dir, *, progress=print, regret: bool = False, counter=None) ->
     _trajectory_figures(st, fig_dir, *trajectory_jobs)
     st.pool.shutdown()
     st.release()
+    st.count(STAGES, stages, stages)
     st.log(f"done: tables and figures in {out_dir}")
     return dict(tables={k: t.rows for k, t in out.items()}, calibration=cal.to_json(),
                 wall_s=time.perf_counter() - st.t_start)
