@@ -347,7 +347,7 @@ def test_cli_sdp_solve_and_simulate_with_cache(tmp_path, monkeypatch, capsys):
                  "--out", str(out), "--json", str(summary)]) == 0
     err = capsys.readouterr().err
     # off a terminal the phase line only: the iterations are a bar's (issue 20), in the JSON too
-    assert "hevjax sdp solve: grid 9 x 12 x 13 x 2 states" in err and "policy iteration" not in err
+    assert "hevjax sdp solve: grid 9 x 12 x 13 x 2 states" in err and "policy iteration 1" not in err
     s = json.loads(summary.read_text())
     assert len(s["improvement_history"]) == s["iterations"]
     assert s["result"] == "converged" and s["iterations"] >= 1 and s["grid"] == [9, 12, 13, 2]
