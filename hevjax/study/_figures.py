@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 from .._io import save_figure
+from ..plot import RPM_PER_RAD_S
 from ..model._metrics import DWELL_BIN_EDGES_S
 from ._calibration import DWELL_BETAS, DWELL_TIMES
 
-RPM_PER_RAD_S = 60 / (2 * np.pi)
 FUEL_LABEL = "fuel, l/100 km (SOC-corrected)"
 
 
