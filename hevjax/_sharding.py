@@ -11,7 +11,17 @@ module holds the pieces:
   padded to a multiple of the device count (dummy cycles with ``n_steps = 0``,
   repeated sweep settings);
 * :func:`shard_leading`, :func:`replicate`: placement of a pytree's array leaves;
-* :func:`unpad`: the padding removed from results.
+* :func:`unpad`: the padding removed from results, on the host;
+* :func:`per_shard`: a function run on every device's shard (``shard_map``), for
+  what is a reduction over the batch (the gradient calibration's sum over cycles).
+
+No sharded program holds a cross-device collective (all-gather, all-reduce,
+collective-permute): every cycle and setting is independent, the padding is cut
+on the host and reductions over the batch are summed on the host from per-device
+partial results. XLA:CPU aborts a process whose collective waits longer than its
+terminate timeout (40 s) for a starved device thread, so a collective would make
+a long sweep on a busy machine fail; ``tests/test_sharding.py`` checks the
+compiled programs (docs/performance.md, "Sharding").
 
 With one device nothing is padded or placed: the callers run exactly as without
 this module (same arrays, same compilations).
@@ -147,13 +157,50 @@ def replicate(tree, mesh: Mesh):
 def unpad(tree, n: int, axis: int = 0):
     """Keep the first ``n`` entries along ``axis`` of every array leaf that has that axis: the padding
     of :func:`pad_leading` / :func:`pad_cycles` dropped, in the original order. Leaves already of
-    length ``n`` are returned as they are (keeping their sharding)."""
+    length ``n`` are returned as they are (keeping their sharding). A leaf on several devices is
+    cut on the host, shard by shard (on the devices, slicing a split axis to a length that is not
+    a multiple of the device count is an all-gather), and comes back on the default device."""
     def cut(x):
         if not eqx.is_array(x) or np.ndim(x) <= axis or x.shape[axis] == n:
             return x
+        if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+            return jnp.asarray(np.take(np.asarray(x), np.arange(n), axis=axis))
         return jax.lax.slice_in_dim(x, 0, n, axis=axis)
 
     return jax.tree_util.tree_map(cut, tree)
+
+
+def per_shard(fn, mesh: Mesh, split, *args):
+    """``fn(*args)`` on every device of ``mesh`` with its own shard (``jax.shard_map``, jitted; one
+    compilation per ``fn``, ``mesh``, ``split`` and argument structure).
+
+    ``split``: one bool per argument, ``True`` for an argument whose array leaves are split along
+    their leading axis (a multiple of the device count: :func:`pad_cycles`, :func:`pad_leading`),
+    ``False`` for one whole on every device. Non-array leaves are static. Every array leaf of
+    ``fn``'s output must carry a leading axis per shard (a partial sum as shape ``(1,)``); they are
+    concatenated along it over the devices, in mesh order, and stay on them. There is no
+    communication between devices: reduce the partial results on the host.
+    """
+    if len(split) != len(args):
+        raise ValueError(f"per_shard: {len(split)} split flags for {len(args)} arguments; allowed: one per argument")
+    return _per_shard(fn, mesh, tuple(bool(s) for s in split), args)
+
+
+@eqx.filter_jit
+def _per_shard(fn, mesh, split, args):
+    axis = mesh.axis_names[0]
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    out_static = []
+
+    def body(dyn):
+        out_dynamic, out_rest = eqx.partition(fn(*eqx.combine(dyn, static)), eqx.is_array)
+        out_static.append(out_rest)
+        return out_dynamic
+
+    in_specs = tuple(PartitionSpec(axis) if s else PartitionSpec() for s in split)
+    out = jax.shard_map(body, mesh=mesh, in_specs=(in_specs,), out_specs=PartitionSpec(axis),
+                        check_vma=False)(dynamic)
+    return eqx.combine(out, out_static[0])
 
 
 def sharding_mesh(devices, *trees) -> Mesh | None:

@@ -4,6 +4,8 @@ devices (this process has already initialised JAX with one)."""
 
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -164,21 +166,57 @@ SCRIPT = textwrap.dedent(r"""
     out["even_fuel_sharding"] = _sharding.describe(s4.fuel)
     placed = _sharding.shard_leading(_sharding.pad_cycles(batch, 4), _sharding.device_mesh())
     out["padded_input_sharding"] = _sharding.describe(placed.speed)
-    out["even_fuel_maxdiff"] = summary_diff(s4.fuel[:3], b.summary.fuel[::-1])
+    # compared on the host: indexing a sharded array on the devices is an all-gather
+    out["even_fuel_maxdiff"] = summary_diff(np.asarray(s4.fuel)[:3], np.asarray(b.summary.fuel)[::-1])
     lap("done")
     print("RESULT " + json.dumps(out))
 """)
 
 
-@pytest.fixture(scope="module")
-def two_devices():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_ENABLE_X64="1",
-               JAX_PLATFORMS="cpu", PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+COLLECTIVES = re.compile(r"\b(all-gather|all-reduce|collective-permute|all-to-all|reduce-scatter|"
+                         r"collective-broadcast|ragged-all-to-all)(-start)?\(")
+
+
+def _run_script(dump=None, timeout=300):
+    """The SCRIPT in a subprocess with two forced host devices; its RESULT. ``dump``: a folder for
+    XLA's dump of every compiled program (after optimisation, as text)."""
+    flags = "--xla_force_host_platform_device_count=2"
+    if dump is not None:
+        flags += f" --xla_dump_to={dump} --xla_dump_hlo_as_text"
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu",
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=300)
+                          timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT "):])
+
+
+def sharded_collectives(dump) -> dict:
+    """``{program: [collective, ...]}`` over the programs in an XLA dump folder that were compiled for
+    both devices (``num_partitions=2``), and ``{"": count}`` of those programs."""
+    found, programs = {}, 0
+    for name in sorted(os.listdir(dump)):
+        if not name.endswith(".cpu_after_optimizations.txt"):
+            continue
+        with open(os.path.join(dump, name)) as fh:
+            text = fh.read()
+        if "num_partitions=2" not in text.split("\n", 1)[0]:
+            continue
+        programs += 1
+        ops = sorted({m.group(1) for m in COLLECTIVES.finditer(text)})
+        if ops:
+            found[name.split(".")[1]] = ops
+    return dict(found, **{"": programs})
+
+
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    dump = tmp_path_factory.mktemp("xla_dump")
+    out = _run_script(dump)
+    out["collectives"] = sharded_collectives(dump)
+    shutil.rmtree(dump, ignore_errors=True)  # about 100 MB of HLO, LLVM IR and objects
+    return out
 
 
 def test_two_forced_host_devices(two_devices):
@@ -209,3 +247,32 @@ def test_output_is_sharded_and_compiles_once(two_devices):
     assert two_devices["padded_input_sharding"] == dict(devices=2, spec="P('batch',)")
     assert two_devices["recompiled"] == 0
     assert two_devices["even_fuel_maxdiff"] <= 1e-12
+
+
+def test_no_sharded_program_holds_a_collective(two_devices):
+    # every program compiled for both devices, the simulators, the sweeps, the initial-SOC runs, the
+    # gradient's value-and-gradient and the small operations on their results: none waits on the
+    # other device (XLA:CPU aborts a collective starved for 40 s on a busy machine)
+    found = dict(two_devices["collectives"])
+    programs = found.pop("")
+    assert programs >= 6, programs  # the dump was read: at least the sharded runs above
+    assert found == {}
+
+
+def _spinner():
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+@pytest.mark.slow
+def test_sharded_runs_equal_one_device_with_two_busy_processes_beside_them():
+    spinners = [_spinner(), _spinner()]
+    try:
+        out = _run_script(timeout=900)
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait()
+    for key in ("ecms_maxdiff", "simulate_maxdiff", "per_cycle_maxdiff", "sweep_cycle_axis_maxdiff",
+                "initial_soc_maxdiff", "even_fuel_maxdiff"):
+        assert out[key] <= 1e-12, (key, out[key])
+    assert out["gradient_maxdiff"] <= 1e-10

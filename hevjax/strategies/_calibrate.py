@@ -297,6 +297,31 @@ def _bucket_lagrangian(z, relaxation, params, speed, slope, n_steps, temperature
 
 _bucket_value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(_bucket_lagrangian, has_aux=True))
 
+# which arguments of _bucket_lagrangian carry the cycle axis (split over the devices)
+_SPLIT = (False, False, False, True, True, True, False, True, False, False, False, False, False)
+
+
+def _shard_value_and_grad(z, *args):
+    """One device's part of :func:`_bucket_value_and_grad`, for :func:`hevjax._sharding.per_shard`:
+    the value, the objective and the gradient over its own cycles as partial sums (leading axis 1),
+    the constraint values per cycle. The host adds the partial sums (no all-reduce)."""
+    (value, (objective, g, _)), grad = eqx.filter_value_and_grad(_bucket_lagrangian, has_aux=True)(z, *args)
+    return value[None], objective[None], g, grad[None]
+
+
+def _value_and_grad(mesh, z, *args):
+    """``(value, objective, constraint values, gradient)`` of :func:`_bucket_lagrangian` as host
+    values (the constraint values as a NumPy ``(cycles, 3)`` array); with a mesh, the cycle axis
+    is split over its devices and the devices' partial sums added here."""
+    if mesh is None:
+        (value, (objective, g, _)), grad = _bucket_value_and_grad(z, *args)
+        return float(value), float(objective), np.asarray(g), grad
+    from .._sharding import per_shard
+
+    value, objective, g, grad = per_shard(_shard_value_and_grad, mesh, _SPLIT, z, *args)
+    return (float(np.sum(np.asarray(value))), float(np.sum(np.asarray(objective))), np.asarray(g),
+            jnp.asarray(np.sum(np.asarray(grad), axis=0)))
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class GradientCalibration(Result):
@@ -379,13 +404,12 @@ def _descend(params, cycles, relaxation, z, *, describe, project, judge, mask=No
         total, objective, grads, gs = 0.0, 0.0, jnp.zeros_like(z), []
         for (idx, b), mu in zip(buckets, multipliers):
             t0 = time.perf_counter()
-            (value, (obj, g, _)), grad = _bucket_value_and_grad(
-                z, relaxation, params, b.speed, b.slope, b.n_steps, jnp.asarray(tau), mu, jnp.asarray(rho), margins,
-                jnp.asarray(charge_value), jnp.asarray(fuel_scale), jnp.asarray(soc_offsets, float))
-            value.block_until_ready()
+            value, obj, g, grad = _value_and_grad(
+                mesh, z, relaxation, params, b.speed, b.slope, b.n_steps, jnp.asarray(tau), mu, jnp.asarray(rho),
+                margins, jnp.asarray(charge_value), jnp.asarray(fuel_scale), jnp.asarray(soc_offsets, float))
             if not history:
                 compile_s += time.perf_counter() - t0
-            total, objective, grads = total + float(value), objective + float(obj), grads + grad
+            total, objective, grads = total + value, objective + obj, grads + grad
             gs.append(g)
         return total, objective, grads, gs
 
@@ -400,7 +424,7 @@ def _descend(params, cycles, relaxation, z, *, describe, project, judge, mask=No
                 if not np.all(np.isfinite(np.asarray(grad))):
                     raise FloatingPointError(f"non-finite gradient {np.asarray(grad)} at z = {np.asarray(z)}; "
                                              "raise the temperature")
-                violation = max(float(jnp.max(g)) for g in gs)
+                violation = max(float(np.max(g)) for g in gs)
                 named = describe(z)
                 history.append(dict(step=n_grad, objective_l_per_100km=objective, lagrangian=value,
                                     max_violation=violation, temperature=float(tau), **named))
