@@ -170,6 +170,7 @@ def test_plot_functions_return_figures_with_the_named_panels():
         hevjax.plot.trajectory({}, cycle)
 
 
+@pytest.mark.slow  # 20-35 s: out of the default run, which must stay well inside CI's 30 minutes
 def test_simulate_plot_of_ecms_on_wltc(tmp_path):
     """The issue's command: ``hevjax simulate --strategy ecms --cycles wltc_class3b --plot run.png``."""
     png = tmp_path / "run.png"

@@ -131,6 +131,7 @@ def test_resolving_some_cycles_on_a_finer_grid_is_solving_them_there(params, pul
         hevjax.resolve_cycles_dwell(params, cycles, coarse, [0], rules, n_soc=1, soc_tolerance=tol)
 
 
+@pytest.mark.slow  # 20-35 s: out of the default run, which must stay well inside CI's 30 minutes
 def test_the_regret_optimum_is_refined_where_a_strategy_is_below_it(params, pull_away, monkeypatch):
     """``refined_optimum``: the cycles where a rival is below the optimum are solved again on the
     finer grids in turn (the same final window), the others are kept; with no rival below,

@@ -75,6 +75,7 @@ def _child(**env):
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # 20-35 s: out of the default run, which must stay well inside CI's 30 minutes
 def test_small_loops_change_no_result_bit_and_switches_are_honoured():
     tuned = _child()
     plain = _child(HEVJAX_XLA_TUNING="0", HEVJAX_GC_FREEZE="0")

@@ -335,6 +335,7 @@ def test_bad_sdp_config(tmp_path, key, value, message):
         hevjax.load_strategy_config(raw)
 
 
+@pytest.mark.slow  # 20-35 s: out of the default run, which must stay well inside CI's 30 minutes
 def test_cli_sdp_solve_and_simulate_with_cache(tmp_path, monkeypatch, capsys):
     import json
 

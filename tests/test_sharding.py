@@ -55,6 +55,17 @@ def test_padding_helpers_one_device():
             _sharding.resolve_devices(bad)
 
 
+def test_per_shard_runs_a_function_on_each_shard_one_device():
+    mesh = _sharding.device_mesh(1)
+    x, w = jnp.arange(6.0).reshape(3, 2), jnp.asarray([1.0, 10.0])
+    # a partial sum per shard (leading axis 1), a per-row value, a static output passed through
+    part, rows, tag = _sharding.per_shard(lambda a, b, name: ((a @ b).sum(keepdims=True), a @ b, name), mesh,
+                                          (True, False, False), x, w, "static")
+    assert part.tolist() == [float((x @ w).sum())] and rows.tolist() == (x @ w).tolist() and tag == "static"
+    with pytest.raises(ValueError, match="2 split flags for 3 arguments; allowed: one per argument"):
+        _sharding.per_shard(lambda a, b, c: a, mesh, (True, False), x, w, 1)
+
+
 def test_one_device_runs_unsharded_with_no_extra_compilation(params):
     assert jax.device_count() == 1  # the test process: the sharded runs are in the subprocess below
     assert _sharding.sharding_mesh(None, params) is None
