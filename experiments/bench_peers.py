@@ -34,7 +34,12 @@ Jobs
    runs (the ``simulate_cycles`` job and, for reference, the padded ``simulate`` one, which traces one
    program instead of three). The FASTSim child reads the traces from a JSON file (it imports no JAX).
    This script does not switch the persistent cache on in its own process: the warm jobs' "first"
-   column is the in-process compilation.
+   column is the in-process compilation. Both tools start from cached bytecode: pip byte-compiles
+   FASTSim's and JAX's modules when it installs them, but an editable install of hevjax has none
+   until Python writes it, which ``PYTHONDONTWRITEBYTECODE`` prevents (then every child compiles
+   hevjax's sources again, about 0.3 s). So the script byte-compiles the hevjax package first
+   (``compileall``, as ``pip install .`` does); ``--no-bytecode`` leaves it as it is, and the JSON
+   says which (``hevjax_bytecode``).
 
 The tools alternate inside each repeat (FASTSim, heuristic, ECMS, ...); each figure is the best of
 ``--repeat`` runs (``--repeat-one``, default 50, for the one-UDDS job: a call takes a few ms, and the
@@ -241,6 +246,17 @@ def fresh(args, tool, traces_path, cache):
     return out
 
 
+def byte_compile_hevjax() -> str:
+    """Byte-compile the installed hevjax package, as ``pip install .`` does (see the docstring)."""
+    import compileall
+
+    import hevjax
+
+    folder = os.path.dirname(os.path.abspath(hevjax.__file__))
+    ok = compileall.compile_dir(folder, quiet=1)
+    return f"compiled by the benchmark (compileall {folder}: {'ok' if ok else 'failed'})"
+
+
 def cache_files(folder):
     return sum(len(names) for _, _, names in os.walk(folder))
 
@@ -289,6 +305,8 @@ def main():
     ap.add_argument("--s0", default=str(S0_DOC), help="ECMS s0, or 'auto' (hevjax.default_ecms_factor)")
     ap.add_argument("--fastsim-history", action="store_true", help="FASTSim records every step (save_interval 1)")
     ap.add_argument("--no-fresh", action="store_true", help="skip the fresh-process job")
+    ap.add_argument("--no-bytecode", action="store_true",
+                    help="do not byte-compile hevjax before the fresh-process job (see the docstring)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--child", choices=FRESH_TOOLS, help=argparse.SUPPRESS)
     ap.add_argument("--traces", help=argparse.SUPPRESS)
@@ -367,6 +385,7 @@ def main():
 
     # 3. the 100-cycle mix, fresh processes
     if not args.no_fresh:
+        result["hevjax_bytecode"] = "as found" if args.no_bytecode else byte_compile_hevjax()
         tmp = tempfile.mkdtemp(prefix="bench-peers-")
         try:
             traces = os.path.join(tmp, "traces.json")
