@@ -11,14 +11,6 @@ from ._moved import install as _install_old_paths, old_module as _old_module
 
 _install_old_paths()  # hevjax._sdp and the other flat paths of earlier versions still import
 
-from .strategies._calibrate import (
-    GradientCalibration,
-    calibrate_ecms_gradient,
-    calibrate_heuristic_gradient,
-    relaxed_heuristic_step,
-    relaxed_rollout,
-    relaxed_step,
-)
 from ._artefact import ArtefactError, CacheWarning
 from ._results import (DPSolution, PMPSolution, PolicyAgreement, PolicyFit, PolicySizes, PsiMatch, Result,
                        SDPSolveInfo, StrategySummary)
@@ -31,7 +23,6 @@ from ._cache import (
     disable_compilation_cache,
     enable_compilation_cache,
 )
-from ._derived import cached_driver_model, cached_ecms_factor, cached_lookahead_table, cached_pmp_solve
 from .model._config import (
     PlausibilityWarning,
     VehicleSpec,
@@ -42,13 +33,8 @@ from .model._config import (
     plausibility_errors,
 )
 from .strategies._control import AbstractController, EngineConstraint, Heuristic, Thermal, enforce, least_unmet
-from .strategies._driveability import DecelerationRule, HighSpeedRule, MinimumDwell, NoiseRules, with_driveability
 from .strategies._ecms import ECMS, default_ecms_factor, match_psi
-from .strategies._ecms_predictive import LookaheadTable, PredictiveECMS, lookahead_table
 from .strategies._pmp import PMP, equivalence_factor, pmp_solve
-from .strategies._vehicle_dp import Replay, dp_controls, dp_solve_cycles, vehicle_dp_model
-from .strategies._dwell_dp import (dp_solve_cycles_dwell, dwell_dp_model, dwell_rules, hold_steps, replay_under_rules,
-                                   resolve_cycles_dwell)
 from .cycles._cycles import (
     Cycle,
     CycleBatch,
@@ -66,51 +52,6 @@ from .cycles._cycles import (
     resample_cycle,
     shipped_cycles,
 )
-from .cycles._generate import (
-    RANDOM100_MIX,
-    RANDOM100_SEED,
-    Plausibility,
-    classify,
-    compare_to_reference,
-    generate_cycles,
-    generate_random100,
-    random100_criteria,
-    ks_distance,
-    plausible,
-    reference_driver_model,
-    sample_traces,
-    write_cycle_set,
-)
-from .cycles._markov import DriverModel, fit_driver_model, load_driver_model, save_driver_model
-from .cycles._markov import describe as describe_driver_model
-from .solvers._policy_iteration import (
-    AbstractMDP,
-    PIResult,
-    PISolution,
-    TabularMDP,
-    evaluate_policy,
-    evaluate_policy_krylov,
-    pi_result,
-    policy_iteration,
-)
-from .solvers._policy_iteration import result_code as pi_result_code
-from .strategies._sdp import (
-    SDP,
-    SDP_GMRES_CYCLES,
-    SDP_GMRES_RESTART,
-    HybridSDP,
-    SDPGrid,
-    SDPMap,
-    build_sdp,
-    cached_sdp_map,
-    load_sdp_map,
-    save_sdp_map,
-    sdp_grid,
-    sdp_map_from_solution,
-    sdp_policy_iteration,
-    sdp_solve,
-)
-from .strategies._sdp import stage_tables as sdp_stage_tables
 from .model._params import (
     Battery,
     Chassis,
@@ -165,43 +106,13 @@ from ._simulate import (
     stack_controllers,
     to_numpy,
 )
-from .strategies._sdp_mlp import (
-    SDPMLP,
-    PolicyNet,
-    PolicyTraining,
-    SDPPolicy,
-    cached_sdp_policy,
-    fit_sdp_policy,
-    load_sdp_policy,
-    policy_nbytes,
-    read_policy_info,
-    save_sdp_policy,
-    size_report,
-    visit_weights,
-)
-from .strategies._sdp_mlp import training_cycles as sdp_policy_training_cycles
 from ._sharding import device_mesh, resolve_devices
-from .study._runs import (
-    DEFAULT_COMPARE,
-    SOC_BOUND_MARGIN,
-    SOC_CORRECTION_OFFSETS,
-    add_gains,
-    build_strategy,
-    calibrate_ecms,
-    calibrate_sdp,
-    run_strategy,
-    summarize_runs,
-    sweep,
-)
 from .model._interp import interp1d, interp2d
 from ._io import save_figure, write_atomic, write_csv, write_json
 from ._provenance import provenance, spec_fingerprint
-from . import plot
-from .strategies._sdp import fingerprint
 from .model._data import read_engine_testpoints
 from . import _io
 from ._limits import memory_limit_gb
-from .model._validation import engine_fit_report
 
 __version__ = "0.1.0"
 
@@ -210,8 +121,54 @@ from ._runtime import freeze_imported_objects as _freeze_imported_objects
 _freeze_imported_objects()  # last: the objects of the import, out of the collector's reach (hevjax._runtime)
 
 
-def __getattr__(name):  # hevjax._sdp and the other old module paths, as attributes
+# Imported on first use (PEP 562): simulating needs none of these modules (SDP, MLP policy, DP,
+# driveability, calibration, cycle generation, the study), and importing them all would cost
+# every process about 0.2 s. ``from hevjax import SDP`` and ``hevjax.SDP`` work as before.
+_LAZY_NAMES = {
+    ".strategies._calibrate": ("GradientCalibration", "calibrate_ecms_gradient",
+        "calibrate_heuristic_gradient", "relaxed_heuristic_step", "relaxed_rollout", "relaxed_step"),
+    "._derived": ("cached_driver_model", "cached_ecms_factor", "cached_lookahead_table", "cached_pmp_solve"),
+    ".strategies._driveability": ("DecelerationRule", "HighSpeedRule", "MinimumDwell", "NoiseRules",
+        "with_driveability"),
+    ".strategies._ecms_predictive": ("LookaheadTable", "PredictiveECMS", "lookahead_table"),
+    ".strategies._vehicle_dp": ("Replay", "dp_controls", "dp_solve_cycles", "vehicle_dp_model"),
+    ".strategies._dwell_dp": ("dp_solve_cycles_dwell", "dwell_dp_model", "dwell_rules", "hold_steps",
+        "replay_under_rules", "resolve_cycles_dwell"),
+    ".cycles._generate": ("RANDOM100_MIX", "RANDOM100_SEED", "Plausibility", "classify",
+        "compare_to_reference", "generate_cycles", "generate_random100", "random100_criteria", "ks_distance",
+        "plausible", "reference_driver_model", "sample_traces", "write_cycle_set"),
+    ".cycles._markov": ("DriverModel", "fit_driver_model", "load_driver_model", "save_driver_model",
+        "describe_driver_model"),
+    ".solvers._policy_iteration": ("AbstractMDP", "PIResult", "PISolution", "TabularMDP", "evaluate_policy",
+        "evaluate_policy_krylov", "pi_result", "policy_iteration", "pi_result_code"),
+    ".strategies._sdp": ("SDP", "SDP_GMRES_CYCLES", "SDP_GMRES_RESTART", "HybridSDP", "SDPGrid", "SDPMap",
+        "build_sdp", "cached_sdp_map", "load_sdp_map", "save_sdp_map", "sdp_grid", "sdp_map_from_solution",
+        "sdp_policy_iteration", "sdp_solve", "sdp_stage_tables", "fingerprint"),
+    ".strategies._sdp_mlp": ("SDPMLP", "PolicyNet", "PolicyTraining", "SDPPolicy", "cached_sdp_policy",
+        "fit_sdp_policy", "load_sdp_policy", "policy_nbytes", "read_policy_info", "save_sdp_policy",
+        "size_report", "visit_weights", "sdp_policy_training_cycles"),
+    ".study._runs": ("DEFAULT_COMPARE", "SOC_BOUND_MARGIN", "SOC_CORRECTION_OFFSETS", "add_gains",
+        "build_strategy", "calibrate_ecms", "calibrate_sdp", "run_strategy", "summarize_runs", "sweep"),
+    ".model._validation": ("engine_fit_report",),
+}
+_ALIASES = {"describe_driver_model": "describe", "pi_result_code": "result_code",  # name here: name there
+            "sdp_stage_tables": "stage_tables", "sdp_policy_training_cycles": "training_cycles"}
+_LAZY = {name: module for module, names in _LAZY_NAMES.items() for name in names} | {"plot": ".plot"}
+
+
+def __getattr__(name):  # the names of _LAZY, then hevjax._sdp and the other old module paths, as attributes
+    if name in _LAZY:
+        import importlib
+
+        module = importlib.import_module(_LAZY[name], __name__)
+        value = module if name == "plot" else getattr(module, _ALIASES.get(name, name))
+        globals()[name] = value  # later lookups find it without this function
+        return value
     module = _old_module(name)
     if module is None:
         raise AttributeError(f"module 'hevjax' has no attribute {name!r}")
     return module
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
