@@ -21,7 +21,7 @@ on the host and reductions over the batch are summed on the host from per-device
 partial results. XLA:CPU aborts a process whose collective waits longer than its
 terminate timeout (40 s) for a starved device thread, so a collective would make
 a long sweep on a busy machine fail; ``tests/test_sharding.py`` checks the
-compiled programs (docs/performance.md, "Sharding").
+compiled programs (docs/performance.md, "No collective in a sharded program").
 
 With one device nothing is padded or placed: the callers run exactly as without
 this module (same arrays, same compilations).

@@ -203,9 +203,9 @@ def _run_script(dump=None, timeout=300):
     return json.loads(line[len("RESULT "):])
 
 
-def sharded_collectives(dump) -> dict:
-    """``{program: [collective, ...]}`` over the programs in an XLA dump folder that were compiled for
-    both devices (``num_partitions=2``), and ``{"": count}`` of those programs."""
+def sharded_collectives(dump) -> tuple[dict, int]:
+    """``({program: [collective, ...]}, count)`` over the programs in an XLA dump folder that were
+    compiled for both devices (``num_partitions=2``)."""
     found, programs = {}, 0
     for name in sorted(os.listdir(dump)):
         if not name.endswith(".cpu_after_optimizations.txt"):
@@ -218,14 +218,14 @@ def sharded_collectives(dump) -> dict:
         ops = sorted({m.group(1) for m in COLLECTIVES.finditer(text)})
         if ops:
             found[name.split(".")[1]] = ops
-    return dict(found, **{"": programs})
+    return found, programs
 
 
 @pytest.fixture(scope="module")
 def two_devices(tmp_path_factory):
     dump = tmp_path_factory.mktemp("xla_dump")
     out = _run_script(dump)
-    out["collectives"] = sharded_collectives(dump)
+    out["collectives"], out["sharded_programs"] = sharded_collectives(dump)
     shutil.rmtree(dump, ignore_errors=True)  # about 100 MB of HLO, LLVM IR and objects
     return out
 
@@ -264,10 +264,9 @@ def test_no_sharded_program_holds_a_collective(two_devices):
     # every program compiled for both devices, the simulators, the sweeps, the initial-SOC runs, the
     # gradient's value-and-gradient and the small operations on their results: none waits on the
     # other device (XLA:CPU aborts a collective starved for 40 s on a busy machine)
-    found = dict(two_devices["collectives"])
-    programs = found.pop("")
+    programs = two_devices["sharded_programs"]
     assert programs >= 6, programs  # the dump was read: at least the sharded runs above
-    assert found == {}
+    assert two_devices["collectives"] == {}
 
 
 def _spinner():

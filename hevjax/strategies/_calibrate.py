@@ -295,7 +295,8 @@ def _bucket_lagrangian(z, relaxation, params, speed, slope, n_steps, temperature
     return objective + penalty, (objective, g, nominal)
 
 
-_bucket_value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(_bucket_lagrangian, has_aux=True))
+_lagrangian_value_and_grad = eqx.filter_value_and_grad(_bucket_lagrangian, has_aux=True)
+_bucket_value_and_grad = eqx.filter_jit(_lagrangian_value_and_grad)
 
 # which arguments of _bucket_lagrangian carry the cycle axis (split over the devices)
 _SPLIT = (False, False, False, True, True, True, False, True, False, False, False, False, False)
@@ -305,7 +306,7 @@ def _shard_value_and_grad(z, *args):
     """One device's part of :func:`_bucket_value_and_grad`, for :func:`hevjax._sharding.per_shard`:
     the value, the objective and the gradient over its own cycles as partial sums (leading axis 1),
     the constraint values per cycle. The host adds the partial sums (no all-reduce)."""
-    (value, (objective, g, _)), grad = eqx.filter_value_and_grad(_bucket_lagrangian, has_aux=True)(z, *args)
+    (value, (objective, g, _)), grad = _lagrangian_value_and_grad(z, *args)
     return value[None], objective[None], g, grad[None]
 
 
