@@ -27,6 +27,7 @@ damaged or foreign executable is compiled again (from JAX's compilation cache wh
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -331,8 +332,21 @@ def _trace(fn, args, kwargs, arrays):
         return out_leaves
 
     specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=_weak(a)) for a in arrays]
-    exported = export.export(jax.jit(flat))(*specs)
+    with _one_source_line():
+        exported = export.export(jax.jit(flat))(*specs)
     return dataclasses.replace(exported, _get_vjp=None), box["skeleton"]
+
+
+def _one_source_line():
+    """Lower with one source line per operation in its location, not JAX's whole Python traceback
+    (``jax_include_full_tracebacks_in_locations``): the same program with less metadata, about a
+    fifth smaller to keep and faster to load in a new process (docs/performance.md)."""
+    try:
+        from jax._src import config as _config
+
+        return _config.include_full_tracebacks_in_locations(False)
+    except (ImportError, AttributeError):  # another JAX: its default
+        return contextlib.nullcontext()
 
 
 def _rebuild(x, it):

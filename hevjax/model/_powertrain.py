@@ -71,6 +71,9 @@ class Demand(eqx.Module):
     ``candidates``: the step's :class:`CandidateTable` when the simulator evaluated it for every
     step before the loop over time (:meth:`hevjax.AbstractController.step_table`), else ``None``.
     Derived from the other fields; no physics reads it (see :func:`candidate_table`).
+    ``wheel``: ``(T_pwt N m, wheel speed rad/s)`` of the step when :func:`cycle_demand` computed
+    them for every step (:func:`wheel_demand` of the other fields, bit for bit), else ``None``:
+    :func:`wheel_demand` returns it instead of evaluating the road load again for every reader.
     """
 
     speed: Float[Array, ""]  # v_k, m/s
@@ -78,6 +81,7 @@ class Demand(eqx.Module):
     slope: Float[Array, ""]  # rad, > 0 uphill
     gear: Int[Array, ""]  # 0 neutral, 1..n_gears
     candidates: "CandidateTable | None" = None
+    wheel: "tuple[Float[Array, ''], Float[Array, '']] | None" = None
 
 
 class PowertrainState(eqx.Module):
@@ -139,7 +143,14 @@ def traction_force(params: VehicleParams, speed, acceleration, slope):
 
 
 def wheel_demand(params: VehicleParams, demand: Demand):
-    """Wheel torque T_pwt (N m) and wheel speed (rad/s) of the step (thesis 1.9, 1.14)."""
+    """Wheel torque T_pwt (N m) and wheel speed (rad/s) of the step (thesis 1.9, 1.14): ``demand.wheel``
+    when the demand carries it (:func:`cycle_demand`), else computed."""
+    if demand.wheel is not None:
+        return demand.wheel
+    return _wheel_demand(params, demand)
+
+
+def _wheel_demand(params: VehicleParams, demand: Demand):
     v = mean_speed(params, demand)
     force = traction_force(params, v, demand.acceleration, demand.slope)
     torque = jnp.where(v > 0, force * params.chassis.wheel_radius, 0.0)
@@ -579,5 +590,7 @@ def cycle_demand(params: VehicleParams, speed: Float[Array, " n_samples"], slope
     acceleration = (speed[1:] - speed[:-1]) / params.time_step
     demand = Demand(speed=speed[:-1], acceleration=acceleration, slope=slope[:-1],
                     gear=jnp.zeros(speed.shape[0] - 1, jnp.int32))
-    torque, _ = jax.vmap(wheel_demand, in_axes=(None, 0))(params, demand)
-    return eqx.tree_at(lambda d: d.gear, demand, shift_gears(params, speed, torque))
+    torque, wheel_speed = jax.vmap(_wheel_demand, in_axes=(None, 0))(params, demand)
+    # the road load once per step: read from here, it is not evaluated again in every fusion that uses it
+    return Demand(speed=demand.speed, acceleration=acceleration, slope=demand.slope,
+                  gear=shift_gears(params, speed, torque), wheel=(torque, wheel_speed))
