@@ -1,5 +1,7 @@
 """Road load, energy balance, shift law and component maps."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -144,3 +146,20 @@ def test_battery_pack_size(params):
     # the energy between the full and the empty OCV is larger: 2.08 kWh (docs/validation.md)
     energy_kwh = float(np.trapezoid(voc, soc)) * float(b.capacity) / 3.6e6
     assert energy_kwh == pytest.approx(2.083, rel=0.01)
+
+
+def test_demand_carries_the_wheel_demand_of_its_fields_bit_for_bit(params, all_cycles):
+    """``cycle_demand`` keeps ``(T_pwt, wheel speed)`` per step in ``Demand.wheel``; ``wheel_demand``
+    returns it, and it is what the fields give without it (on a hilly trace, under ``jit``)."""
+    cycle = all_cycles[0]
+    slope = 0.04 * np.sin(np.arange(cycle.speed.shape[0]) / 30.0)
+
+    def both(speed, slope):
+        demand = hevjax.cycle_demand(params, speed, slope)
+        bare = dataclasses.replace(demand, wheel=None)
+        return demand.wheel, jax.vmap(hevjax.wheel_demand, in_axes=(None, 0))(params, bare)
+
+    (torque, speed), (torque_bare, speed_bare) = jax.jit(both)(jnp.asarray(cycle.speed), jnp.asarray(slope))
+    np.testing.assert_array_equal(np.asarray(torque), np.asarray(torque_bare))
+    np.testing.assert_array_equal(np.asarray(speed), np.asarray(speed_bare))
+    assert np.any(np.asarray(torque) != 0.0)
