@@ -11,8 +11,10 @@ import json
 def spec_fingerprint(spec) -> str:
     """SHA-256 (16 hex digits) of a validated config dataclass (e.g. a
     :class:`~hevjax.model._config.StrategiesSpec`), over its canonical JSON: the same settings,
-    from whatever file or dict, give the same fingerprint."""
-    text = json.dumps(dataclasses.asdict(spec), sort_keys=True, default=repr)
+    from whatever file or dict, give the same fingerprint: ``source`` (where they were read from)
+    is left out."""
+    settings = {k: v for k, v in dataclasses.asdict(spec).items() if k != "source"}
+    text = json.dumps(settings, sort_keys=True, default=repr)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -281,3 +281,19 @@ def test_map_reader(tmp_path, reader, text, pattern):
         return
     with pytest.raises(ValueError, match=r"map\.csv: " + pattern):
         reader(p)
+
+
+def test_strategy_config_fingerprint_is_of_the_settings_not_of_the_file(tmp_path):
+    import hevjax
+
+    shipped = hevjax.load_strategy_config()
+    copy_path = tmp_path / "elsewhere" / "strategies.yaml"
+    copy_path.parent.mkdir()
+    copy_path.write_text(pathlib.Path(shipped.source).read_text())
+    moved = hevjax.load_strategy_config(copy_path)
+    assert moved.source != shipped.source
+    assert hevjax.spec_fingerprint(moved) == hevjax.spec_fingerprint(shipped)
+    raw = yaml.safe_load(copy_path.read_text())
+    raw["ecms"]["kp"] = float(raw["ecms"]["kp"]) + 1.0
+    copy_path.write_text(yaml.safe_dump(raw))
+    assert hevjax.spec_fingerprint(hevjax.load_strategy_config(copy_path)) != hevjax.spec_fingerprint(shipped)
