@@ -9,7 +9,10 @@ compile time (first call less the best run) apart from the best run (``block_unt
 cycle-steps/s, the ratio new/previous and the largest difference of the summaries (each field
 relative to its largest value over the cycles, at least 1). The default revision is the HEAD
 before issue 17 ("today's" implementation of that issue). Both read the package data of this
-checkout (the copy's ``importlib.resources`` name ``hevjax``).
+checkout (the copy's ``importlib.resources`` name ``hevjax``), except the strategy config: ECMS
+runs this checkout's k_p, psi and torques in both (the same computation: the difference is a
+check), the heuristic each revision's own shipped settings (its rule has changed since: an assist
+mode), so its difference is not a check. An older parser refuses sections added after it.
 """
 
 import argparse
@@ -45,6 +48,11 @@ def previous_package(revision: str, folder: str):
     return importlib.import_module("hevjax_prev")
 
 
+def previous_strategy_config(folder: str) -> str:
+    """The copied revision's own shipped strategy config (its parser refuses later sections)."""
+    return os.path.join(folder, "hevjax_prev", "data", "configs", "strategies.yaml")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--revision", default="b26feb5", help="git revision to compare with (default: before issue 17)")
@@ -74,11 +82,11 @@ def main():
                 params = pkg.load_vehicle()
                 pcycles = load(pkg)
                 if name == "ecms":
-                    e = pkg.load_strategy_config().ecms
+                    e = hevjax.load_strategy_config().ecms
                     ctrl = pkg.ECMS(s0=jnp.asarray(2.6), kp=jnp.asarray(e.kp), psi=jnp.asarray(e.psi),
                                     n_torques=e.torques)
                 else:
-                    ctrl = pkg.Heuristic.from_config()
+                    ctrl = pkg.Heuristic.from_config(None if pkg is hevjax else previous_strategy_config(folder))
                 runs[label] = (lambda pkg=pkg, params=params, ctrl=ctrl, pc=pcycles:
                                pkg.simulate_cycles(params, ctrl, pc, bucket_steps=600))
             first, best, out = {}, {k: np.inf for k in runs}, {}
@@ -95,7 +103,8 @@ def main():
                 print(f"{name + ', ' + label:26s} {first[label] - best[label]:10.2f} {best[label]:8.3f} "
                       f"{steps / best[label]:14.4g}")
             print(f"{name + ': new / previous':26s} {'':10s} {'':8s} {best['previous'] / best['new']:13.2f}x"
-                  f"   largest difference {_agree(out['new'], out['previous']):.2g}")
+                  f"   largest difference {_agree(out['new'], out['previous']):.2g}"
+                  + ("" if name == "ecms" else " (each revision's own settings: not a check)"))
 
 
 if __name__ == "__main__":
