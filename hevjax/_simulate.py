@@ -31,6 +31,7 @@ benchmarks); the results agree to rounding.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import equinox as eqx
@@ -257,8 +258,7 @@ def _scan_blocks(body, carry0, demand: Demand, valid, extra_xs, tables, steps: i
 
     def outer(carry, x):
         d, k, ok, rest = x
-        d = Demand(speed=d.speed, acceleration=d.acceleration, slope=d.slope, gear=d.gear, candidates=tables(d, rest),
-                   wheel=d.wheel)
+        d = dataclasses.replace(d, candidates=tables(d, rest))  # every other field as it came
         return jax.lax.scan(body, carry, (d, ok, k) + rest)
 
     xs = (jax.tree_util.tree_map(blocked, demand), padded_k.reshape(n_blocks, steps),
