@@ -57,6 +57,7 @@ from .model._params import (
     Chassis,
     Engine,
     Motor,
+    TraceMissTolerance,
     Transmission,
     VehicleParams,
     load_vehicle,
@@ -79,6 +80,7 @@ from .model._powertrain import (
     engine_max_torque,
     engine_speed,
     engine_torque_for_demand,
+    engine_torque_limit,
     evaluate_candidates,
     gear_ratio,
     grid_demand,
@@ -88,9 +90,11 @@ from .model._powertrain import (
     open_circuit_voltage,
     shift_gears,
     step,
+    trace_miss_step,
     traction_force,
     wheel_demand,
 )
+from .model._metrics import trace_miss
 from ._packing import PackedBatch, lane_layout, pack_cycles
 from ._simulate import (
     Solution,

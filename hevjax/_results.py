@@ -122,7 +122,8 @@ class StrategySummary(Result):
     per-cycle figures), ``..._corrected[_cycle_mean]`` (SOC-corrected), ``None`` where undefined
     with the reason in ``undefined``; ``fuel_g`` in g. ``by_kind``: the same fuel figures per
     cycle kind; ``per_cycle``: one row per cycle (name -> dict). Events per minute, SOC figures
-    (fraction), dwell times (s), ``unmet_s`` (s), the pathway efficiencies (thesis 3.14-3.17;
+    (fraction), dwell times (s), ``unmet_s`` (s; ``trace_miss_cycles``: the cycles whose unmet demand
+    is within the vehicle's trace-miss tolerance, feasible with a note in their row), the pathway efficiencies (thesis 3.14-3.17;
     ``None`` where undefined). ``settings``: the strategy's own figures (``kp``, ``alpha``, ...),
     spliced into the JSON before ``per_cycle``. Set later: ``soc_window_ok`` and ``final_soc_ok``
     (:func:`hevjax.sweep`), ``wall_s``, ``notes`` (anything else, via :meth:`annotate`) and
@@ -152,6 +153,7 @@ class StrategySummary(Result):
     short_dwell_threshold_s: float
     dwell_histogram: list
     unmet_s: float
+    trace_miss_cycles: list
     short_dwell_times: int
     rule_counts: dict
     eta_direct: float | None

@@ -46,7 +46,8 @@ from ._packing import PackedBatch, gather_steps, pack_cycles
 from .model._metrics import DWELL_BIN_EDGES_S, PATHWAY_KEYS, SHORT_DWELL_S, pathway_energies
 from .model._params import VehicleParams
 from ._programs import cached_program
-from .model._powertrain import Demand, PowertrainState, Status, StepResult, cycle_demand, mean_speed, step
+from .model._powertrain import (Demand, PowertrainState, Status, StepResult, cycle_demand, mean_speed, step,
+                                trace_miss_step)
 from ._sharding import (
     leading_size,
     pad_cycles,
@@ -78,6 +79,11 @@ class Summary(eqx.Module):
     infeasible_steps: Int[Array, "..."]  # steps whose applied control had any Status bit
     saturated_steps: Int[Array, "..."]  # steps with engine torque saturated
     status: Int[Array, "..."]  # OR of every step's Status bits
+    slip_energy: Float[Array, "..."]  # J dissipated in the slipping clutch
+    unmet_energy: Float[Array, "..."]  # J of wheel demand not delivered (unmet torque x wheel speed x dt)
+    unmet_distance: Float[Array, "..."]  # m behind the trace, summed over the unmet steps (trace_miss_step)
+    unmet_delay: Float[Array, "..."]  # s behind the trace, summed over the unmet steps
+    speed_deficit_max: Float[Array, "..."]  # m/s, the largest speed shortfall of a step
     pathway: dict  # PATHWAY_KEYS -> summed energies, J (see hevjax._metrics)
     rules: dict  # driveability-rule counters (name -> count), empty without rules (hevjax._driveability)
 
@@ -112,7 +118,8 @@ def _block_steps(n: int, table_bytes: int, lanes: int) -> int:
 
 BLOCK_BYTES = 2 * 2**20
 BLOCK_STEPS = (4, 256)
-_SUMS = ("fuel", "distance", "on_time")  # the float totals, then the pathway energies
+# the float totals, then the pathway energies
+_SUMS = ("fuel", "distance", "on_time", "slip", "unmet_energy", "unmet_distance", "unmet_delay")
 _COUNTS = ("events", "short", "unmet", "infeasible", "saturated")  # the counts, then the dwell histogram
 
 
@@ -210,7 +217,7 @@ def _lane_start(params, soc, ctrl):
     soc = jnp.asarray(soc, dtype)
     acc = dict(sums=jnp.zeros(len(_SUMS) + len(PATHWAY_KEYS), dtype),
                counts=jnp.zeros(len(_COUNTS) + len(DWELL_BIN_EDGES_S) - 1, jnp.int32), soc_min=soc, soc_max=soc,
-               last_event=zero_i - 1, status=zero_i)
+               deficit_max=jnp.zeros((), dtype), last_event=zero_i - 1, status=zero_i)
     return PowertrainState(soc=soc, engine_on=jnp.zeros((), bool)), ctrl.init(params), acc
 
 
@@ -225,7 +232,9 @@ def _accumulate(params, acc: dict, state, state_next, r: StepResult, d: Demand, 
     dwell_s = (k - acc["last_event"]).astype(params.soc_initial.dtype) * dt
     counted = event & (acc["last_event"] >= 0)
     energies = pathway_energies(params, d, r)
-    step_sums = jnp.stack([r.fuel, mean_speed(params, d) * dt, jnp.where(r.engine_on, dt, 0.0)]
+    miss = trace_miss_step(params, d, r)
+    step_sums = jnp.stack([r.fuel, mean_speed(params, d) * dt, jnp.where(r.engine_on, dt, 0.0),
+                           r.slip_power * dt, miss["energy"], miss["distance"], miss["delay"]]
                           + [energies[key] for key in PATHWAY_KEYS])
     dwell_bin = jnp.sum(dwell_s >= edges)  # = hevjax._metrics.dwell_bin, without a loop
     step_counts = jnp.concatenate([
@@ -236,6 +245,7 @@ def _accumulate(params, acc: dict, state, state_next, r: StepResult, d: Demand, 
     return dict(sums=acc["sums"] + jnp.where(ok, step_sums, 0.0), counts=acc["counts"] + step_counts,
                 soc_min=jnp.minimum(acc["soc_min"], state_next.soc),
                 soc_max=jnp.maximum(acc["soc_max"], state_next.soc),
+                deficit_max=jnp.maximum(acc["deficit_max"], jnp.where(ok, miss["speed"], 0.0)),
                 last_event=jnp.where(event, k, acc["last_event"]),
                 status=acc["status"] | jnp.where(ok, r.status, 0))
 
@@ -271,7 +281,7 @@ def _record(acc, state, rules: dict, names) -> jax.Array:
     """A cycle's totals as one vector (counts exact in floating point): sums, counts, SOC min, max,
     final, the Status bits, the rule counters (in the order of ``names``)."""
     dtype = acc["sums"].dtype
-    scalars = [acc["soc_min"], acc["soc_max"], state.soc, acc["status"].astype(dtype)]
+    scalars = [acc["soc_min"], acc["soc_max"], state.soc, acc["status"].astype(dtype), acc["deficit_max"]]
     return jnp.concatenate([acc["sums"], acc["counts"].astype(dtype), jnp.stack(scalars).astype(dtype),
                             jnp.stack([rules[k] for k in names]).astype(dtype) if names else jnp.zeros(0, dtype)])
 
@@ -282,7 +292,8 @@ def _unrecord(rec, names) -> dict:
     i = jnp.int32
     return dict(sums=rec[..., :s], counts=rec[..., s:s + c].astype(i), soc_min=rec[..., s + c],
                 soc_max=rec[..., s + c + 1], soc_final=rec[..., s + c + 2], status=rec[..., s + c + 3].astype(i),
-                rules={k: rec[..., s + c + 4 + j].astype(i) for j, k in enumerate(names)})
+                deficit_max=rec[..., s + c + 4],
+                rules={k: rec[..., s + c + 5 + j].astype(i) for j, k in enumerate(names)})
 
 
 def _summary(params, totals: dict, n_steps) -> Summary:
@@ -294,6 +305,9 @@ def _summary(params, totals: dict, n_steps) -> Summary:
                    soc_max=totals["soc_max"], engine_events=c["events"], dwell_histogram=counts[..., len(_COUNTS):],
                    short_dwells=c["short"], engine_on_time=sums["on_time"], unmet_steps=c["unmet"],
                    infeasible_steps=c["infeasible"], saturated_steps=c["saturated"], status=totals["status"],
+                   slip_energy=sums["slip"], unmet_energy=sums["unmet_energy"],
+                   unmet_distance=sums["unmet_distance"], unmet_delay=sums["unmet_delay"],
+                   speed_deficit_max=totals["deficit_max"],
                    pathway={key: sums[key] for key in PATHWAY_KEYS}, rules=totals["rules"])
 
 

@@ -46,6 +46,7 @@ class NumpyModel:
         self.wot_speed, self.wot_torque = g(e.full_load_speed), g(e.full_load_torque)
         self.e_tmax, self.e_pmax, self.e_wmax = float(e.max_torque), float(e.max_power), float(e.max_speed)
         self.idle, self.idle_fuel = float(e.idle_speed), float(e.idle_fuel_rate)
+        self.launch = float(e.launch_speed)
         self.m_speed, self.m_torque, self.m_eff = g(m.speed), g(m.torque), g(m.efficiency)
         self.m_tmax, self.m_tmin, self.m_pmax, self.m_wmax = float(m.max_torque), float(m.min_torque), \
             float(m.max_power), float(m.max_speed)
@@ -59,6 +60,12 @@ class NumpyModel:
         curve = interp1d(w, self.wot_speed, self.wot_torque)
         return np.clip(np.minimum(np.minimum(curve, self.e_tmax), self.e_pmax / np.maximum(w, 1e-6)), 0, None)
 
+    def torque_limit(self, geared):
+        """The most engine torque at gearbox-input speed ``geared``: at max(geared, idle), or at the
+        launch speed where the clutch may slip there and that gives more."""
+        low = float(self.engine_tmax(max(geared, self.idle)))
+        return max(low, float(self.engine_tmax(self.launch))) if geared < self.launch else low
+
     def demand(self, speed):
         """Per step: v_k, a_k, wheel torque, wheel speed, gear (Annex 2)."""
         a = np.diff(speed) / self.dt
@@ -68,11 +75,12 @@ class NumpyModel:
         force = self.m_eq * a + 0.5 * self.rho * self.cda * vm**2 + roll
         torque = np.where(vm > 0, force * self.r, 0.0)
         gears = np.zeros(v.size, int)
+        gears[0] = 1 if (torque[0] > 0 and v[0] == 0) else 0  # a launch at step 0
         for k in range(1, v.size):
             gp = gears[k - 1]
             gi = max(gp, 1) - 1
             w = v[k - 1] / self.r * self.ig[gi] * self.idiff if gp != 0 else 0.0
-            if torque[k] > 0 and gp == 0:
+            if torque[k] > 0 and (gp == 0 or v[k] == 0):  # Annex 2, and a launch from standstill
                 gears[k] = 1
             elif w > self.shift_up[gi] and gp < self.ig.size:
                 gears[k] = gp + 1
@@ -92,12 +100,17 @@ class NumpyModel:
         running = on & engaged
         idle = on & (not engaged)
         geared = wheel_speed * ratio
-        w_eng = np.where(running, max(geared, self.idle), np.where(idle, self.idle, 0.0))
-        tmax = self.engine_tmax(w_eng)
+        low = max(geared, self.idle)
+        t_low, t_launch = float(self.engine_tmax(low)), float(self.engine_tmax(self.launch))
+        # the clutch slips at the launch speed for a torque beyond the engine at max(geared, idle)
+        launching = (geared < self.launch) & (t_launch > t_low) & (np.asarray(t_req) > t_low)
+        w_run = np.where(launching, self.launch, low)
+        w_eng = np.where(running, w_run, np.where(idle, self.idle, 0.0))
+        tmax = np.where(launching, t_launch, t_low)
         t_eng = np.where(running, np.clip(t_req, 0, tmax), 0.0)
         cutoff = (t_eng <= 0) & (wheel_torque <= 0)
         fuel = np.where(idle, self.idle_fuel, np.where(running & ~cutoff,
-                        interp2d(w_eng, t_eng, self.e_speed, self.e_torque, self.e_fuel), 0.0)) * self.dt
+                        interp2d(np.broadcast_to(w_eng, np.shape(t_eng)), t_eng, self.e_speed, self.e_torque, self.e_fuel), 0.0)) * self.dt
         mratio, meff = self.imot * self.idiff, self.emot * self.ediff
         w_mot = wheel_speed * mratio
         rest = wheel_torque - t_eng * ratio * eff
@@ -151,7 +164,7 @@ def heuristic_cycle(model, h, speed, soc0=0.5, line=None):
         gi = min(max(g, 1), model.ig.size) - 1
         ratio, eff = model.ig[gi] * model.idiff, model.eg[gi] * model.ediff
         w = max(wheel_speed[k] * ratio, model.idle)
-        tmax = float(model.engine_tmax(w))
+        tmax = model.torque_limit(wheel_speed[k] * ratio)
         power = torque[k] * wheel_speed[k]
         engaged = g > 0 and wheel_speed[k] > 0
         t_opt = min(float(interp1d(w, model.e_speed, line)), tmax)
@@ -213,8 +226,7 @@ def dp_cycle(model, speed, n_soc=401, n_torques=41, tol=0.005, soc_target=0.5):
     for k in range(v.size - 1, -1, -1):
         g = gears[k]
         gi = min(max(g, 1), model.ig.size) - 1
-        w = max(wheel_speed[k] * model.ig[gi] * model.idiff, model.idle)
-        tmax = model.engine_tmax(w)
+        tmax = model.torque_limit(wheel_speed[k] * model.ig[gi] * model.idiff)
         t_dem = torque[k] / (model.ig[gi] * model.idiff * model.eg[gi] * model.ediff) \
             if (g > 0 and torque[k] > 0) else 0.0
         on = np.concatenate([[False], np.ones(n_torques + 1, bool)])  # + the exact-demand candidate

@@ -3,22 +3,25 @@
 import numpy as np
 
 
-def annex2_gears(speed, torque_wheels, wheel_radius, gear_ratios, differential_ratio, n_min_rpm, n_max_rpm):
+def annex2_gears(speed, torque_wheels, wheel_radius, gear_ratios, differential_ratio, n_min_rpm, n_max_rpm,
+                 launch=False):
     """Line-by-line transcription of the thesis Annex 2 MATLAB code (1-based -> 0-based).
 
     ``speed``: Vehicle_Speed samples (m/s), length Cycle_Length; ``torque_wheels``:
     Torque_Wheels per sample (index ii); returns Gear_Number (length Cycle_Length).
+    ``launch``: hevjax's launch rule on top (first gear for a positive demand at zero speed,
+    whatever the previous gear, and at the first sample).
     """
     cycle_length = len(speed)
     ratio_primary_to_wheel = [g * differential_ratio for g in gear_ratios]
-    gear_number = [0]
+    gear_number = [1 if launch and torque_wheels[0] > 0 and speed[0] == 0 else 0]
     engine_speed = [0.0]
     for ii in range(2, cycle_length):  # MATLAB: for ii = 2:Cycle_Length-1
         i = ii - 1  # 0-based index of MATLAB's ii
         engine_speed.append((gear_number[i - 1] != 0)
                             * speed[i - 1] / wheel_radius * ratio_primary_to_wheel[max(gear_number[i - 1], 1) - 1]
                             * 30 / np.pi)
-        if torque_wheels[i] > 0 and gear_number[i - 1] == 0:
+        if torque_wheels[i] > 0 and (gear_number[i - 1] == 0 or (launch and speed[i] == 0)):
             gear_number.append(1)
         elif engine_speed[i] > n_max_rpm[max(gear_number[i - 1], 1) - 1] and gear_number[i - 1] < 6:
             gear_number.append(gear_number[i - 1] + 1)

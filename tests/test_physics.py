@@ -53,7 +53,7 @@ def test_equivalent_mass(params):
     assert float(params.chassis.equivalent_mass) == pytest.approx(1930 + 4 * 1.1 / 0.317**2)
 
 
-def test_shift_law_equals_annex2_transcription(params, all_cycles):
+def test_shift_law_equals_annex2_transcription_with_the_launch(params, all_cycles):
     t = params.transmission
     batch = hevjax.batch_cycles(all_cycles)
 
@@ -67,10 +67,16 @@ def test_shift_law_equals_annex2_transcription(params, all_cycles):
         n = cycle.n_steps
         # Torque_Wheels per sample: steps 0..N-1; the last sample has no step (never read)
         torque_per_sample = np.concatenate([torque[i, :n], [0.0]])
-        ref = annex2_gears(cycle.speed, torque_per_sample, float(params.chassis.wheel_radius),
-                           [float(x) for x in t.gear_ratios], float(t.differential_ratio),
-                           [750, 1500, 1500, 1500, 1500, 1500], [3000, 3000, 3000, 3000, 3000, 5000])
+        args = (cycle.speed, torque_per_sample, float(params.chassis.wheel_radius),
+                [float(x) for x in t.gear_ratios], float(t.differential_ratio),
+                [750, 1500, 1500, 1500, 1500, 1500], [3000, 3000, 3000, 3000, 3000, 5000])
+        ref = annex2_gears(*args, launch=True)
         np.testing.assert_array_equal(gears[i, :n], ref[:-1], err_msg=cycle.name)
+        # against Annex 2 as printed: each run of differences starts at a launch (v_k = 0, T_pwt > 0)
+        study = annex2_gears(*args)[:-1]
+        differ = gears[i, :n] != study
+        starts = np.flatnonzero(differ & ~np.concatenate([[False], differ[:-1]]))
+        assert np.all((cycle.speed[starts] == 0) & (torque[i, starts] > 0)), cycle.name
         assert gears[i, :n].min() == 0 and 3 <= gears[i, :n].max() <= 6
 
 

@@ -136,7 +136,9 @@ class TransmissionSpec:
 class EngineSpec:
     """Engine. map_path (test-point CSV), torque_scale [-], fuel_scale [-],
     max_torque [N m], max_power [W], max_speed [rad/s], idle_speed [rad/s],
-    idle_fuel_speed [rad/s] (speed at which the map gives idle fuel at 0 N m)."""
+    idle_fuel_speed [rad/s] (speed at which the map gives idle fuel at 0 N m),
+    launch_speed [rad/s] (engine speed held while the clutch slips to pull away with more
+    than the idle-speed torque; hevjax/data/SOURCES.md)."""
 
     map_path: pathlib.Path
     torque_scale: float
@@ -146,6 +148,7 @@ class EngineSpec:
     max_speed: float
     idle_speed: float
     idle_fuel_speed: float
+    launch_speed: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,6 +183,17 @@ class BatterySpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class TraceMissSpec:
+    """Trace-miss tolerances (FASTSim's ``SimDriveParams`` defaults): distance_fraction [-] (missed
+    distance / cycle distance), time_fraction [-] (delay / cycle duration), speed [m/s] (largest
+    speed shortfall). A cycle whose unmet demand stays within all three is feasible."""
+
+    distance_fraction: float
+    time_fraction: float
+    speed: float
+
+
+@dataclasses.dataclass(frozen=True)
 class SimulationSpec:
     """Simulation. time_step [s]."""
 
@@ -201,6 +215,7 @@ class VehicleSpec:
     battery: BatterySpec
     simulation: SimulationSpec
     source: str
+    trace_miss: TraceMissSpec = None
 
 
 # ------------------------------------------------------------------- schema
@@ -253,6 +268,7 @@ _SCHEMA: dict[str, tuple[type, dict[str, tuple[str, str, float, str | None]]]] =
         "max_speed_rpm": ("max_speed", "num", _RPM, "pos"),
         "idle_speed_rpm": ("idle_speed", "num", _RPM, "pos"),
         "idle_fuel_speed_rpm": ("idle_fuel_speed", "num", _RPM, "pos"),
+        "launch_speed_rpm": ("launch_speed", "num", _RPM, "pos"),
     }),
     "motor": (MotorSpec, {
         "map": ("map_path", "map", 1.0, None),
@@ -276,8 +292,20 @@ _SCHEMA: dict[str, tuple[type, dict[str, tuple[str, str, float, str | None]]]] =
     "simulation": (SimulationSpec, {
         "time_step_s": ("time_step", "num", 1.0, "pos"),
     }),
+    "trace_miss": (TraceMissSpec, {
+        "distance_fraction": ("distance_fraction", "num", 1.0, "nonneg"),
+        "time_fraction": ("time_fraction", "num", 1.0, "nonneg"),
+        "speed_mps": ("speed", "num", 1.0, "nonneg"),
+    }),
 }
 _TOP_KEYS = ("name", *_SCHEMA)
+# keys that may be left out, with the value taken then (as written in YAML); their sources are in
+# hevjax/data/SOURCES.md: the launch speed, and FASTSim's default trace-miss tolerances
+DEFAULTS = {
+    "engine": {"launch_speed_rpm": 1500.0},
+    "trace_miss": {"distance_fraction": 1e-3, "time_fraction": 1e-3, "speed_mps": 1.0},
+}
+_OPTIONAL_SECTIONS = ("trace_miss",)
 _MAX_GEARS = 10
 
 # dotted key -> (low, high, unit as written in YAML): the range of a passenger car;
@@ -343,8 +371,17 @@ def _field(key: str, kind: str, factor: float, rule: str | None, x: Any, base_di
     raise AssertionError(kind)
 
 
+def _with_defaults(name: str, raw: Any) -> Any:
+    """``raw`` with the :data:`DEFAULTS` of section ``name`` for the keys it leaves out."""
+    if not isinstance(raw, Mapping) or name not in DEFAULTS:
+        return raw
+    return {**DEFAULTS[name], **raw}
+
+
 def _section(name: str, raw: Any, base_dir, schema=None) -> Any:
     cls, fields = (_SCHEMA if schema is None else schema)[name]
+    if schema is None:
+        raw = _with_defaults(name, raw)
     if not isinstance(raw, Mapping):
         raise ValueError(f"{name} = {raw!r}: must be a mapping with keys {', '.join(fields)}")
     for k in raw:
@@ -386,6 +423,11 @@ def _cross_checks(raw: Mapping[str, Any]) -> None:
         raise ValueError(
             f"engine.idle_speed_rpm = {e['idle_speed_rpm']!r}: must be < "
             f"engine.max_speed_rpm = {e['max_speed_rpm']!r}"
+        )
+    if not e["idle_speed_rpm"] <= e["launch_speed_rpm"] < e["max_speed_rpm"]:
+        raise ValueError(
+            f"engine.launch_speed_rpm = {e['launch_speed_rpm']!r}: must lie in [engine.idle_speed_rpm, "
+            f"engine.max_speed_rpm) = [{e['idle_speed_rpm']!r}, {e['max_speed_rpm']!r})"
         )
     if not b["soc_min"] < b["soc_max"]:
         raise ValueError(
@@ -510,14 +552,17 @@ def load_config(source: str | pathlib.Path | Mapping[str, Any] | None = None) ->
             raise ValueError(
                 f"{k}: unknown section (value {raw[k]!r}); allowed top-level keys: {', '.join(_TOP_KEYS)}"
             )
-    for k in _TOP_KEYS:
+    required = [k for k in _TOP_KEYS if k not in _OPTIONAL_SECTIONS]
+    for k in required:
         if k not in raw:
-            raise ValueError(f"{k}: missing top-level key; top level needs: {', '.join(_TOP_KEYS)}")
+            raise ValueError(f"{k}: missing top-level key; top level needs: {', '.join(required)}"
+                             f" (optional: {', '.join(_OPTIONAL_SECTIONS)})")
     name = raw["name"]
     if not isinstance(name, str) or not name.strip():
         raise ValueError(f"name = {name!r}: must be a non-empty string")
+    raw = {**raw, **{s: raw.get(s, {}) for s in _OPTIONAL_SECTIONS}}
     sections = {s: _section(s, raw[s], base_dir) for s in _SCHEMA}
-    _cross_checks(raw)
+    _cross_checks({s: _with_defaults(s, v) for s, v in raw.items()})
     _plausibility_checks(raw, label)
     return VehicleSpec(name=name, **sections, source=label)
 

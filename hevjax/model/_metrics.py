@@ -151,3 +151,32 @@ def engine_operating_points(solution, time_step: float = 1.0):
     t = solution.trajectory
     keep = np.asarray(solution.mask) & (np.asarray(t.engine_torque) > 0)
     return np.asarray(t.engine_speed)[keep], np.asarray(t.engine_torque)[keep]
+
+
+def trace_miss(params: VehicleParams, unmet_s, distance_m, duration_s, unmet_distance_m, unmet_delay_s,
+               speed_deficit_mps) -> dict:
+    """The trace-miss figures of one cycle (host side, plain floats) against the vehicle's
+    tolerances (:class:`hevjax.TraceMissTolerance`; FASTSim's convention, docs/validation.md):
+    ``distance_fraction`` (missed distance / cycle distance), ``time_fraction`` (delay / duration),
+    ``speed_mps`` (the largest speed shortfall) and ``within_tolerance`` (all three within, or no
+    unmet step at all)."""
+    tol = params.trace_miss
+    distance_fraction = unmet_distance_m / distance_m if distance_m > 0 else (0.0 if unmet_distance_m == 0 else np.inf)
+    time_fraction = unmet_delay_s / duration_s if duration_s > 0 else 0.0
+    within = unmet_s == 0 or (distance_fraction <= float(tol.distance_fraction)
+                              and time_fraction <= float(tol.time_fraction)
+                              and speed_deficit_mps <= float(tol.speed))
+    return dict(unmet_s=float(unmet_s), distance_m=float(unmet_distance_m), distance_fraction=float(distance_fraction),
+                delay_s=float(unmet_delay_s), time_fraction=float(time_fraction), speed_mps=float(speed_deficit_mps),
+                within_tolerance=bool(within))
+
+
+def trace_miss_text(params: VehicleParams, miss: dict) -> str:
+    """One line on a cycle's trace miss and the tolerances it is judged by."""
+    tol = params.trace_miss
+    return (f"demand unmet on {miss['unmet_s']:g} s: {miss['distance_m']:.3g} m behind the trace "
+            f"({100 * miss['distance_fraction']:.3g} % of the distance; tolerance {100 * float(tol.distance_fraction):g} %), "
+            f"{miss['delay_s']:.3g} s late ({100 * miss['time_fraction']:.3g} % of the duration; tolerance "
+            f"{100 * float(tol.time_fraction):g} %), speed shortfall up to {miss['speed_mps']:.3g} m/s (tolerance "
+            f"{float(tol.speed):g} m/s)")
+

@@ -68,6 +68,7 @@ class Engine(eqx.Module):
     max_speed: Float[Array, ""]  # rad/s
     idle_speed: Float[Array, ""]  # rad/s
     idle_fuel_rate: Float[Array, ""]  # kg/s
+    launch_speed: Float[Array, ""]  # rad/s, held while the clutch slips to pull away (>= idle_speed)
 
 
 class Motor(eqx.Module):
@@ -95,6 +96,17 @@ class Battery(eqx.Module):
     soc_max: Float[Array, ""]
 
 
+class TraceMissTolerance(eqx.Module):
+    """How far a cycle's unmet demand may go before the cycle counts as not driven (FASTSim's
+    convention and defaults, hevjax/data/SOURCES.md): missed distance / cycle distance, delay /
+    cycle duration (both fractions) and the largest speed shortfall (m/s). Zeros: any unmet step
+    is infeasible."""
+
+    distance_fraction: Float[Array, ""]
+    time_fraction: Float[Array, ""]
+    speed: Float[Array, ""]  # m/s
+
+
 class VehicleParams(eqx.Module):
     """The whole vehicle. Pass it first to every model function."""
 
@@ -108,6 +120,7 @@ class VehicleParams(eqx.Module):
     time_step: Float[Array, ""]  # s
     soc_initial: Float[Array, ""]
     soc_target: Float[Array, ""]
+    trace_miss: TraceMissTolerance
 
     def without_motor(self) -> "VehicleParams":
         """The same vehicle with the electric path removed (pure thermal baseline)."""
@@ -146,7 +159,7 @@ def params_from_spec(spec: _config.VehicleSpec) -> VehicleParams:
                       fuel_rate=_f(engine_table.fuel_rate), full_load_speed=_f(engine_table.full_load_speed),
                       full_load_torque=_f(engine_table.full_load_torque), max_torque=_f(e.max_torque),
                       max_power=_f(e.max_power), max_speed=_f(e.max_speed), idle_speed=_f(e.idle_speed),
-                      idle_fuel_rate=_f(idle_fuel)),
+                      idle_fuel_rate=_f(idle_fuel), launch_speed=_f(e.launch_speed)),
         motor=Motor(speed=_f(motor_table.speed), torque=_f(motor_table.torque), efficiency=_f(motor_table.efficiency),
                     max_torque=_f(m.max_torque), min_torque=_f(m.min_torque), max_power=_f(m.max_power),
                     max_speed=_f(motor_table.speed[-1])),
@@ -155,7 +168,10 @@ def params_from_spec(spec: _config.VehicleSpec) -> VehicleParams:
                         charge_resistance=_f(battery_table.charge_resistance), capacity=_f(b.capacity),
                         faradaic_efficiency=_f(b.faradaic_efficiency), soc_min=_f(b.soc_min), soc_max=_f(b.soc_max)),
         fuel_density=_f(spec.fuel.density), fuel_lhv=_f(spec.fuel.lhv), time_step=_f(spec.simulation.time_step),
-        soc_initial=_f(b.soc_initial), soc_target=_f(b.soc_target))
+        soc_initial=_f(b.soc_initial), soc_target=_f(b.soc_target),
+        trace_miss=TraceMissTolerance(distance_fraction=_f(spec.trace_miss.distance_fraction),
+                                      time_fraction=_f(spec.trace_miss.time_fraction),
+                                      speed=_f(spec.trace_miss.speed)))
 
 
 def _check_coverage(spec, engine_table, motor_table):

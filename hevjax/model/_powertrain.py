@@ -15,6 +15,13 @@ Conventions (MODEL.md section 2; thesis 1.2):
   saturated to ``[0, T_max(omega)]`` (reported in ``engine_saturated``), and a
   running engine at zero torque while the wheels do not ask for traction is in
   fuel cut-off. ``engine_on = False`` opens the clutch: zero torque, zero fuel.
+* Launch (clutch slip): while the geared speed is below ``engine.launch_speed``, a torque
+  request above what the engine gives at ``max(geared, idle)`` raises the engine to the
+  launch speed, where it delivers up to ``T_max(launch speed)`` through the slipping clutch
+  (the torque passes, the speed does not). Fuel is taken at the engine's actual speed and
+  torque; the slip power ``T_eng (omega_eng - omega_clutch) >= 0`` is dissipated
+  (:attr:`StepResult.slip_power`). A step that pulls away from standstill (``v_k = 0``,
+  ``T_pwt > 0``) is in first gear (:func:`shift_gears`). docs/validation.md, "Launch".
 * Given the engine torque the motor takes the rest of the wheel torque; the
   brakes take only what the motor cannot absorb, or all of a braking demand when
   the battery cannot accept the regenerated power (``regen_curtailed``).
@@ -123,6 +130,12 @@ class StepResult(eqx.Module):
     @property
     def feasible(self) -> Bool[Array, ""]:
         return self.status == 0
+
+    @property
+    def slip_power(self) -> Float[Array, ""]:
+        """Power dissipated in the slipping clutch, W (>= 0): engine torque times the speed difference
+        between the engine and the gearbox input (0 with the clutch closed, in neutral or engine off)."""
+        return jnp.where(self.clutch_speed > 0, self.engine_torque * (self.engine_speed - self.clutch_speed), 0.0)
 
 
 def mean_speed(params: VehicleParams, demand: Demand):
@@ -252,6 +265,25 @@ def engine_speed(params: VehicleParams, wheel_speed, gear):
     return jnp.maximum(wheel_speed * t.gear_ratios[gi] * t.differential_ratio, params.engine.idle_speed)
 
 
+def _launch_speeds(params: VehicleParams, geared_speed):
+    """``(speed, T_max, T_max at the launch speed, launch possible)`` of a running engine whose gearbox
+    input turns at ``geared_speed`` (rad/s): the speed is ``max(geared, idle)``; below the launch speed
+    the clutch may slip with the engine at ``engine.launch_speed`` instead (where that gives more torque)."""
+    e = params.engine
+    speed = jnp.maximum(geared_speed, e.idle_speed)
+    t_max = engine_max_torque(params, speed)
+    t_launch = engine_max_torque(params, e.launch_speed)
+    return speed, t_max, t_launch, (geared_speed < e.launch_speed) & (t_launch > t_max)
+
+
+def engine_torque_limit(params: VehicleParams, wheel_speed, gear):
+    """The most crankshaft torque the engine can give at ``wheel_speed`` (rad/s) in ``gear`` (N m):
+    ``T_max`` at :func:`engine_speed`, or at the launch speed where the clutch may slip there."""
+    ratio, _ = gear_ratio(params, gear)
+    _, t_max, t_launch, launch = _launch_speeds(params, wheel_speed * ratio)
+    return jnp.where(launch, t_launch, t_max)
+
+
 def model_gear(params: VehicleParams, speed, acceleration):
     """Memoryless gear at ``speed`` (m/s) and ``acceleration`` (m/s^2), as the SDP model drives it:
     the lowest gear below its up-shift speed when accelerating, else the highest above its
@@ -266,6 +298,22 @@ def model_gear(params: VehicleParams, speed, acceleration):
     highest = jnp.max(jnp.where(above_down, g, 1))
     gear = jnp.where(acceleration > 0, lowest, highest)
     return jnp.where(speed > 0, gear, jnp.where(acceleration > 0, 1, 0)).astype(jnp.int32)
+
+
+def trace_miss_step(params: VehicleParams, demand: Demand, r: StepResult) -> dict:
+    """How far step ``r`` falls behind the trace when its demand is unmet: ``speed`` (m/s, the speed
+    lost over the step: unmet force / m_eq x dt), ``distance`` (m, half of it times dt), ``delay`` (s,
+    that distance at the trace's speed at the step's end, at most dt) and ``energy`` (J, unmet torque
+    x wheel speed x dt). A backward model re-joins the trace at the next step, so these are per step;
+    FASTSim's tolerances on them decide whether a cycle counts as driven (docs/validation.md)."""
+    dt = params.time_step
+    c = params.chassis
+    speed = r.unmet_torque / c.wheel_radius / c.equivalent_mass * dt
+    distance = 0.5 * speed * dt
+    v_end = demand.speed + demand.acceleration * dt
+    delay = jnp.where(v_end > 0, jnp.minimum(distance / jnp.where(v_end > 0, v_end, 1.0), dt),
+                      jnp.where(distance > 0, dt, 0.0))
+    return dict(speed=speed, distance=distance, delay=delay, energy=r.unmet_torque * r.wheel_speed * dt)
 
 
 def grid_demand(params: VehicleParams, speed, acceleration) -> Demand:
@@ -336,10 +384,13 @@ def drive_stage(params: VehicleParams, control: Control, demand: Demand) -> Driv
     geared_speed = wheel_speed * engine_ratio
     # the speed of a running engine, and what depends on it alone, are the same for every control
     # (computed from it, not from engine_speed, they stay per step under a vmap over controls)
-    running_speed = jnp.maximum(geared_speed, en.idle_speed)
-    engine_speed = jnp.where(running, running_speed, jnp.where(idle, en.idle_speed, 0.0))
-    t_max = engine_max_torque(params, running_speed)  # read only where the engine runs
+    low_speed, t_max_low, t_max_launch, launch_possible = _launch_speeds(params, geared_speed)
     requested = control.engine_torque
+    # the clutch slips at the launch speed when the torque asked is beyond the engine at low_speed
+    launching = launch_possible & (requested > t_max_low)
+    running_speed = jnp.where(launching, en.launch_speed, low_speed)
+    t_max = jnp.where(launching, t_max_launch, t_max_low)  # read only where the engine runs
+    engine_speed = jnp.where(running, running_speed, jnp.where(idle, en.idle_speed, 0.0))
     engine_torque = jnp.where(running, jnp.clip(requested, 0.0, t_max), 0.0)
     saturated = running & (requested > t_max)
     cutoff = (engine_torque <= 0) & (wheel_torque <= 0)
@@ -459,13 +510,14 @@ def engine_candidates(params: VehicleParams, demand: Demand, n: int) -> Control:
     """The control candidates of every optimising strategy at one step.
 
     Index 0: engine off; 1..n: engine on at ``n`` torques evenly spaced on ``[0, T_max]``
-    at the step's engine speed (index ``n`` is full torque); ``n + 1``: engine on at exactly
+    (:func:`engine_torque_limit`: at the launch speed where the clutch may slip; index ``n`` is
+    full torque); ``n + 1``: engine on at exactly
     the torque that meets the wheel demand with the engine alone
     (:func:`engine_torque_for_demand`, capped at ``T_max``; 0 N m when the wheels brake).
     ``n`` is static. Returns a :class:`Control` with leading axis ``n + 2``.
     """
     _, wheel_speed = wheel_demand(params, demand)
-    t_max = engine_max_torque(params, engine_speed(params, wheel_speed, demand.gear))
+    t_max = engine_torque_limit(params, wheel_speed, demand.gear)
     levels = jnp.linspace(0.0, 1.0, n) * t_max
     exact = jnp.minimum(engine_torque_for_demand(params, demand), t_max).astype(levels.dtype)
     return Control(engine_on=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(n + 1, bool)]),
@@ -553,13 +605,17 @@ def full_torque_candidates(n: int) -> Bool[Array, " n_candidates"]:
 
 
 def shift_gears(params: VehicleParams, speed: Float[Array, " n_samples"], wheel_torque: Float[Array, " n_steps"]):
-    """Annex 2 gear shift law over one cycle (``lax.scan``); the same for every strategy.
+    """Annex 2 gear shift law over one cycle (``lax.scan``), with first gear for a launch; the same for
+    every strategy.
 
     ``speed``: cycle samples v_0..v_N (m/s); ``wheel_torque``: T_pwt of steps 0..N-1.
-    Returns the gear of each step (int32, 0 = neutral); step 0 is in neutral.
+    Returns the gear of each step (int32, 0 = neutral).
     Rule on the previous gear g (engine speed at v_{k-1} in gear g, zero in neutral):
-    T_pwt > 0 and g = 0 -> 1; above the up-shift speed and g < n -> g + 1; below the
-    down-shift speed and g > 1 -> g - 1; v_k = 0 -> 0; else keep.
+    T_pwt > 0 and (g = 0 or v_k = 0) -> 1; above the up-shift speed and g < n -> g + 1; below the
+    down-shift speed and g > 1 -> g - 1; v_k = 0 -> 0; else keep. Annex 2 reads ``g = 0`` alone in
+    the first rule, so a car that stops in gear and pulls away at the next sample was left in
+    neutral at the pull-away step (``v_k = 0`` in the fourth rule); the launch reads ``v_k = 0`` too.
+    Step 0 is in neutral, or in first gear when it pulls away from standstill.
     """
     t = params.transmission
     n_gears = t.gear_ratios.shape[0]
@@ -569,7 +625,7 @@ def shift_gears(params: VehicleParams, speed: Float[Array, " n_samples"], wheel_
         gi = jnp.maximum(g_prev, 1) - 1
         w_eng = jnp.where(g_prev != 0, v_prev / params.chassis.wheel_radius * t.gear_ratios[gi]
                           * t.differential_ratio, 0.0)
-        g = jnp.where((torque > 0) & (g_prev == 0), 1,
+        g = jnp.where((torque > 0) & ((g_prev == 0) | (v_now == 0)), 1,
              jnp.where((w_eng > t.shift_up_speed[gi]) & (g_prev < n_gears), g_prev + 1,
               jnp.where((w_eng < t.shift_down_speed[gi]) & (g_prev > 1), g_prev - 1,
                jnp.where(v_now == 0, 0, g_prev))))
@@ -577,9 +633,10 @@ def shift_gears(params: VehicleParams, speed: Float[Array, " n_samples"], wheel_
         return g, g
 
     n_steps = wheel_torque.shape[0]
+    g0 = jnp.where((wheel_torque[0] > 0) & (speed[0] == 0), 1, 0).astype(jnp.int32)
     xs = (speed[: n_steps - 1], speed[1:n_steps], wheel_torque[1:])
-    _, gears = jax.lax.scan(body, jnp.int32(0), xs)
-    return jnp.concatenate([jnp.zeros(1, jnp.int32), gears])
+    _, gears = jax.lax.scan(body, g0, xs)
+    return jnp.concatenate([g0[None], gears])
 
 
 def cycle_demand(params: VehicleParams, speed: Float[Array, " n_samples"], slope: Float[Array, " n_samples"]) -> Demand:

@@ -53,7 +53,7 @@ from ..model._powertrain import (
     candidate_table,
     drive_stage,
     engine_candidates,
-    engine_max_torque,
+    engine_torque_limit,
     engine_optimal_torque,
     engine_speed,
     engine_torque_for_demand,
@@ -348,7 +348,7 @@ class Heuristic(AbstractController):
         power = wheel_torque * wheel_speed
         engaged = (demand.gear > 0) & (wheel_speed > 0)
         speed = engine_speed(params, wheel_speed, demand.gear)
-        t_max = engine_max_torque(params, speed)
+        t_max = engine_torque_limit(params, wheel_speed, demand.gear)  # at the launch speed when pulling away
         t_opt = jnp.minimum(interp1d(speed, params.engine.speed, optimal_line), t_max)
         return power, engaged, t_max, t_opt, engine_torque_for_demand(params, demand)
 

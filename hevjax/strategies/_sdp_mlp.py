@@ -59,7 +59,7 @@ from .._artefact import (
 from .._io import strict_json
 from .._results import PolicyAgreement, PolicyFit, PolicySizes
 from ._control import AbstractController, enforce
-from ..model._powertrain import Control, engine_max_torque, engine_speed, grid_demand, wheel_demand
+from ..model._powertrain import Control, engine_torque_limit, grid_demand, wheel_demand
 from ._sdp import SDP, SDPMap, cache_dir, cached_sdp_map, fingerprint
 
 POLICY_FORMAT = "hevjax.SDPPolicy/3"  # /2: a content checksum; /3: a pytree artefact
@@ -196,7 +196,7 @@ def _full_load_torque(params, demand):
     """Full-load torque (N m) at the step's engine speed (idle speed at least), as
     :func:`hevjax.engine_candidates` computes it."""
     _, wheel_speed = wheel_demand(params, demand)
-    return engine_max_torque(params, engine_speed(params, wheel_speed, demand.gear))
+    return engine_torque_limit(params, wheel_speed, demand.gear)
 
 
 class SDPMLP(AbstractController):

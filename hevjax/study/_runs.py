@@ -21,7 +21,7 @@ from .._derived import cached_ecms_factor, cached_pmp_solve
 from ..strategies._ecms import ECMS
 from ..strategies._pmp import PMP
 from ..strategies._vehicle_dp import Replay, choices_array, dp_solve_cycles
-from ..model._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel
+from ..model._metrics import SHORT_DWELL_S, pathway_efficiencies, soc_corrected_fuel, trace_miss, trace_miss_text
 from ..model._powertrain import Status
 from .._results import GAIN_KEYS, StrategySummary
 from .._sharding import leading_size
@@ -239,9 +239,16 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
     rows = {}
     for i, c in enumerate(cycles):
         reasons, undefined = [], {}
-        if s["unmet_steps"][i] > 0:
-            reasons.append(f"demand unmet on {int(s['unmet_steps'][i])} step(s) ({s['unmet_steps'][i] * dt:g} s): "
-                           "engine and motor at their limits (SOC window included) could not drive the cycle")
+        miss = trace_miss(params, float(s["unmet_steps"][i] * dt), float(s["distance"][i]), float(s["duration"][i]),
+                          float(s["unmet_distance"][i]), float(s["unmet_delay"][i]), float(s["speed_deficit_max"][i]))
+        miss_note = None
+        if miss["unmet_s"] > 0:
+            text = trace_miss_text(params, miss)
+            if miss["within_tolerance"]:
+                miss_note = f"{text}: within the trace-miss tolerance, the cycle counts as driven"
+            else:
+                reasons.append(f"{text}: beyond the trace-miss tolerance; engine and motor at their limits "
+                               "(SOC window included) could not drive the cycle")
         optimum_failed = optimum_ok is not None and not optimum_ok[i]
         if optimum_failed:
             reasons.append(optimum_why[i])
@@ -254,6 +261,11 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
             soc_final=float(s["soc_final"][i]), soc_min=float(s["soc_min"][i]), soc_max=float(s["soc_max"][i]),
             dwell_times=int(dwells[i]), short_dwell_times=int(s["short_dwells"][i]),
             unmet_s=float(s["unmet_steps"][i] * float(params.time_step)),
+            unmet_energy_kj=float(s["unmet_energy"][i] / 1e3),
+            trace_miss_distance_m=miss["distance_m"], trace_miss_distance_fraction=miss["distance_fraction"],
+            trace_miss_delay_s=miss["delay_s"], trace_miss_time_fraction=miss["time_fraction"],
+            trace_miss_speed_mps=miss["speed_mps"], trace_miss_within_tolerance=miss["within_tolerance"],
+            trace_miss_note=miss_note, clutch_slip_kj=float(s["slip_energy"][i] / 1e3),
             infeasible_steps=int(s["infeasible_steps"][i]), saturated_steps=int(s["saturated_steps"][i]),
             status=Status.describe(int(s["status"][i])),
             rule_counts={k: int(v[i]) for k, v in rules.items()},
@@ -285,6 +297,7 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
         short_dwell_threshold_s=SHORT_DWELL_S,
         dwell_histogram=s["dwell_histogram"].sum(0).tolist(),
         unmet_s=float(s["unmet_steps"].sum() * float(params.time_step)),
+        trace_miss_cycles=[n for n, r in rows.items() if r["trace_miss_note"] is not None],
         short_dwell_times=int(s["short_dwells"].sum()),
         rule_counts={k: int(v.sum()) for k, v in rules.items()},
         **{k: _nan_to_none(v) for k, v in agg.items()},

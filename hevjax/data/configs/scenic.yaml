@@ -40,6 +40,8 @@ engine:
   max_speed_rpm: 6300.0
   idle_speed_rpm: 750.0
   idle_fuel_speed_rpm: 1000.0               # idle fuel = map(1000 rpm, 0 N*m), thesis 1.2.2
+  launch_speed_rpm: 1500.0                  # clutch-slip launch: engine speed held to pull away with more
+                                            # than the idle-speed torque (a choice; SOURCES.md, docs/validation.md)
 
 motor:
   map: motor_advisor_mc_pm49_honda_49kw     # shipped ADVISOR map (or a path to a long CSV)
@@ -64,3 +66,11 @@ battery:
 
 simulation:
   time_step_s: 1.0
+
+# How much unmet demand a cycle may have and still count as driven (FASTSim's SimDriveParams
+# defaults: trace_miss_dist_tol, trace_miss_time_tol, trace_miss_speed_mps_tol; SOURCES.md).
+# All three 0: any unmet step makes the cycle infeasible.
+trace_miss:
+  distance_fraction: 0.001         # missed distance / cycle distance
+  time_fraction: 0.001             # delay behind the trace / cycle duration
+  speed_mps: 1.0                   # largest speed shortfall, m/s
