@@ -99,16 +99,13 @@ def _run_one(args, params, cycles, name, tag, results, controllers) -> None:
 
     from .study._runs import build_strategy, run_strategy
 
+    from ._programs import program_counts
+
     log = _log(args)
     t0 = time.perf_counter()
-    if name in ("pmp", "dp", "ecms"):
-        log(f"{tag}: solving off-line ({'s0 from PMP on the reference cycles' if name == 'ecms' else 'the cycles'};"
-            " compiling on first use) ...")
-    if name == "sdp":
-        log(f"{tag}: the SDP map (solved on first use, about a minute, then cached) ...")
-    if name == "sdp-mlp":
-        log(f"{tag}: the MLP policy (map solved and network fitted on first use, about two minutes, "
-            "then cached) ...")
+    before = program_counts()
+    if name in OFFLINE_START:
+        log(f"{tag}: {OFFLINE_START[name]} ...")
     work = _reporter(args).bar(f"{name}: {OFFLINE_WORK[name]}") if name in OFFLINE_WORK else None
     try:
         ctrl, per_cycle, info = build_strategy(name, params, cycles, args.strategy_config,
@@ -117,13 +114,56 @@ def _run_one(args, params, cycles, name, tag, results, controllers) -> None:
     finally:
         if work is not None:
             work.close()
-    log(f"{tag}: simulating ...")
+    done = _offline_done(name, info, time.perf_counter() - t0)
+    log(f"{tag}: {done + '; ' if done else ''}simulating ...")
     controllers[name] = (ctrl, per_cycle)
     results[name] = run_strategy(params, ctrl, cycles, name=name, per_cycle=per_cycle,
                                  info=info).annotate(wall_s=time.perf_counter() - t0)
     r = results[name]
     log(f"{tag}: {_num(r['fuel_l_per_100km_corrected'], 0, 3)} l/100 km (corrected) in {r['wall_s']:.1f} s"
-        + ("" if r["feasible"] else f"; INFEASIBLE on {len(r['infeasible_cycles'])} cycle(s)"))
+        + _programs_text(before, program_counts())
+        + ("" if r["feasible"] else f"; INFEASIBLE on {len(r['infeasible_cycles'])} cycle(s)")
+        + (f"; {len(r['trace_miss_cycles'])} cycle(s) with a trace miss within tolerance"
+           if r["trace_miss_cycles"] else ""))
+
+
+# what a strategy's off-line phase starts with (the line before its bar)
+OFFLINE_START = {"pmp": "co-states by bisection on the cycles (or from the cache)",
+                 "dp": "DP on the cycles", "dp-dwell": "DP under the dwell time on the cycles",
+                 "ecms": "s0 (the mean PMP factor on the reference cycles, or from the cache)",
+                 "ecms-predictive": "s0 and the look-ahead table (or from the cache)",
+                 "sdp": "the SDP map (from the cache, or solved by policy iteration)",
+                 "sdp-mlp": "the MLP policy (from the cache, or the map solved and the network fitted)"}
+
+
+def _offline_done(name: str, info: dict, seconds: float) -> str:
+    """What the off-line phase did, from the strategy's ``info``: from the cache, or computed in how long."""
+    def said(cached, what):
+        return f"{what} from the cache" if cached else f"{what} computed in {seconds:.1f} s and cached"
+
+    if name == "sdp":
+        return (f"the SDP map from {info['map']}" if info.get("map_source") == "file"
+                else said(info.get("map_cached"), "the SDP map"))
+    if name == "sdp-mlp":
+        return said(info.get("policy_cached"), "the MLP policy")
+    if name == "pmp":
+        return said(info.get("costates_cached"), "the co-states")
+    if name in ("ecms", "ecms-predictive"):
+        if info.get("s0_source") == "config":
+            return "s0 from the strategy config"
+        return said(info.get("s0_cached"), "s0")
+    if name in ("dp", "dp-dwell"):
+        return f"solved in {seconds:.1f} s"
+    return ""
+
+
+def _programs_text(before: dict, after: dict) -> str:
+    """``; programs: N loaded, M compiled`` for what the phase did with kept programs (empty if none)."""
+    loaded, compiled = after["loaded"] - before["loaded"], after["compiled"] - before["compiled"]
+    if not loaded and not compiled:
+        return ""
+    parts = ([f"{loaded} loaded from the cache"] if loaded else []) + ([f"{compiled} compiled"] if compiled else [])
+    return "; programs: " + ", ".join(parts)
 
 
 def _write_csv(args, summaries) -> None:
@@ -206,6 +246,15 @@ def _num(x, width, digits):
     return "-".rjust(width) if x is None else f"{x:{width}.{digits}f}"
 
 
+def _where_reasons(args) -> str:
+    """Where the reasons of every infeasible cycle are written: the JSON or CSV the command writes, if any."""
+    if getattr(args, "json", None):
+        return f", see infeasible_reasons in {'the JSON on standard output' if args.json == '-' else args.json}"
+    if getattr(args, "csv", None):
+        return f", see infeasible_reasons in {args.csv}"
+    return "; --json FILE writes every cycle's infeasible_reasons"
+
+
 def _verdict(args, results: dict) -> int:
     """Warn on stderr about infeasible cycles; the exit code (see the module docstring)."""
     bad = {n: r for n, r in results.items() if not r.get("feasible", True)}
@@ -216,7 +265,7 @@ def _verdict(args, results: dict) -> int:
         first_cycle, first = rows[0]
         print(f"hevjax: warning: {name} is infeasible on {len(rows)} of {len(r['per_cycle'])} cycle(s); "
               f"{first_cycle}: {'; '.join(first['infeasible_reasons'])}"
-              + ("" if len(rows) == 1 else f" (and {len(rows) - 1} more, see the JSON's infeasible_reasons)"),
+              + ("" if len(rows) == 1 else f" (and {len(rows) - 1} more{_where_reasons(args)})"),
               file=sys.stderr)
     if getattr(args, "allow_infeasible", False):
         return 0

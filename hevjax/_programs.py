@@ -56,6 +56,23 @@ class _Uncacheable(Exception):
     pass
 
 
+_counts = collections.Counter()  # what _prepare did in this process: "loaded", "compiled", "traced"
+_counts_lock = threading.Lock()
+
+
+def program_counts() -> dict:
+    """How many kept programs this process has prepared so far: ``loaded`` (the executable read back
+    from the cache folder), ``compiled`` (compiled here, from JAX's compilation cache or not) and, of
+    those, ``traced`` (traced here: no kept program). Differences of two calls tell what a phase did."""
+    with _counts_lock:
+        return {k: _counts[k] for k in ("loaded", "compiled", "traced")}
+
+
+def _count(what: str) -> None:
+    with _counts_lock:
+        _counts[what] += 1
+
+
 def set_trace_folder(folder: "str | None") -> None:
     """Where :func:`cached_program` keeps programs (``None``: nowhere, plain ``filter_jit``).
     Set by :func:`hevjax.enable_compilation_cache`."""
@@ -241,6 +258,7 @@ def _prepare(fn, args, kwargs, arrays, folder, key):
     loaded = _load(path) if os.path.exists(path) else None
     if loaded is None:
         loaded = _trace(fn, args, kwargs, arrays)
+        _count("traced")
         try:
             write_atomic_bytes(path, pickle.dumps((TRACE_FORMAT, *loaded)))
         except OSError:
@@ -250,8 +268,11 @@ def _prepare(fn, args, kwargs, arrays, folder, key):
     compiled = _load_executable(exe_path) if os.path.exists(exe_path) else None
     if compiled is None:
         compiled, from_jax_cache = _compile(exported, arrays)
+        _count("compiled")
         if not from_jax_cache:
             _keep_executable(exe_path, compiled)
+    else:
+        _count("loaded")
     return compiled, skeleton
 
 

@@ -167,7 +167,29 @@ BAD = [
      r"environment = \[1\.2, 9\.8\]: must be a mapping with keys air_density_kg_m3, gravity_m_s2"),
     ("map_not_string", lambda d: _set(d, ["motor", "map"], 42),
      r"motor\.map = 42: must be a shipped map name or a path to a CSV file"),
+    ("launch_below_idle", lambda d: _set(d, ["engine", "launch_speed_rpm"], 600.0),
+     r"engine\.launch_speed_rpm = 600\.0: must lie in \[engine\.idle_speed_rpm, engine\.max_speed_rpm\) = "
+     r"\[750\.0, 6300\.0\)"),
+    ("launch_negative", lambda d: _set(d, ["engine", "launch_speed_rpm"], -1500.0),
+     r"engine\.launch_speed_rpm = -1500\.0: out of range; must be > 0"),
+    ("trace_miss_negative", lambda d: _set(d, ["trace_miss", "speed_mps"], -1.0),
+     r"trace_miss\.speed_mps = -1\.0: out of range; must be >= 0"),
+    ("trace_miss_unknown_key", lambda d: _set(d, ["trace_miss", "distance_m"], 5.0),
+     r"trace_miss\.distance_m: unknown key \(value 5\.0\); allowed keys of trace_miss: distance_fraction, "
+     r"time_fraction, speed_mps"),
 ]
+
+
+def test_launch_speed_and_trace_miss_may_be_left_out_with_their_documented_defaults(raw):
+    """A vehicle config written before the launch and the trace-miss tolerance still loads: the
+    defaults (hevjax/data/SOURCES.md) are those of the shipped config."""
+    old = copy.deepcopy(raw)
+    del old["engine"]["launch_speed_rpm"]
+    del old["trace_miss"]
+    a, b = load_config(old), load_config(raw)
+    assert a.engine.launch_speed == b.engine.launch_speed == pytest.approx(1500 * 3.141592653589793 / 30)
+    assert a.trace_miss == b.trace_miss
+    assert (b.trace_miss.distance_fraction, b.trace_miss.time_fraction, b.trace_miss.speed) == (1e-3, 1e-3, 1.0)
 
 
 @pytest.mark.parametrize("mutate, pattern", [b[1:] for b in BAD], ids=[b[0] for b in BAD])

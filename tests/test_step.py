@@ -228,3 +228,77 @@ def test_candidates_batch(params):
     assert np.all(np.diff(np.asarray(grid.battery_current[2, :22])) <= 1e-12)
     # engine alone: no motor torque, no battery current
     assert abs(float(grid.motor_torque[2, 22])) < 1e-9 and abs(float(grid.battery_current[2, 22])) < 1e-9
+
+
+def _one_step_cycle(speeds):
+    return hevjax.batch_cycles([hevjax.Cycle(name="launch", speed=np.asarray(speeds, float), slope=np.zeros(len(speeds)))])
+
+
+def test_launch_at_3p5_m_s2_is_met_by_the_pure_thermal_vehicle_with_the_slip_loss_accounted(params):
+    """From standstill at 3.5 m/s^2 on a flat road: first gear, the clutch slips with the engine at the
+    launch speed (the idle-speed torque is short), the demand is met; the slip power is >= 0 and the
+    step's energy balance closes with it to 1e-9."""
+    thermal = params.without_motor()
+    demand = hevjax.cycle_demand(thermal, jnp.asarray([0.0, 3.5, 3.5]), jnp.zeros(3))
+    d0 = jax.tree_util.tree_map(lambda x: x[0], demand)
+    assert int(d0.gear) == 1
+    torque = hevjax.engine_torque_for_demand(thermal, d0)
+    idle_limit = hevjax.engine_max_torque(thermal, jnp.maximum(hevjax.wheel_demand(thermal, d0)[1]
+                                                                * hevjax.gear_ratio(thermal, d0.gear)[0],
+                                                                thermal.engine.idle_speed))
+    assert float(torque) > float(idle_limit)  # beyond the engine at its geared (or idle) speed
+    r = hevjax.step(thermal, _state(on=True), _control(True, torque), d0)
+    assert int(r.status) == 0 and float(r.unmet_torque) == 0.0
+    assert float(r.engine_speed) == pytest.approx(float(thermal.engine.launch_speed))
+    assert float(r.clutch_speed) < float(r.engine_speed)
+    slip = float(r.slip_power)
+    assert slip > 0
+    ratio, eff = (float(x) for x in hevjax.gear_ratio(thermal, d0.gear))
+    engine = float(r.engine_torque * r.engine_speed)
+    gearbox_loss = (1 - eff) * float(r.engine_torque * r.clutch_speed)
+    wheel = float(r.wheel_torque * r.wheel_speed)
+    assert engine == pytest.approx(slip + gearbox_loss + wheel, rel=1e-9)
+    assert float(r.fuel) == pytest.approx(float(hevjax.engine_fuel_rate(thermal, r.engine_speed, r.engine_torque)
+                                                * thermal.time_step), rel=1e-12)
+    # and through the simulator, with the strategy's own choice
+    sol = hevjax.simulate(params, hevjax.Thermal(), _one_step_cycle([0.0, 3.5, 3.5]))
+    assert int(sol.summary.unmet_steps[0]) == 0 and float(sol.summary.slip_energy[0]) > 0
+
+
+@pytest.mark.parametrize("gear", [1, 2, 3, 4, 5, 6])
+def test_a_demand_beyond_full_load_in_every_gear_stays_unmet(params, gear):
+    """The launch does not hide a real shortfall: 6 m/s^2 at 20 m/s asks about 270 kW of a 150 kW
+    engine, in any gear (the launch speed included)."""
+    thermal = params.without_motor()
+    d = _demand(20.0, 6.0, gear)
+    limit = hevjax.engine_torque_limit(thermal, hevjax.wheel_demand(thermal, d)[1], d.gear)
+    r = hevjax.step(thermal, _state(on=True), _control(True, 1e4), d)
+    assert int(r.status) & Status.DEMAND_UNMET and float(r.unmet_torque) > 0
+    assert float(r.engine_torque) <= float(limit) + 1e-9
+
+
+def test_an_unmet_step_is_counted_and_judged_by_the_trace_miss_tolerance(params):
+    """One impossible second in a cycle: counted (unmet_steps, unmet distance, speed shortfall); within
+    FASTSim's default tolerance on a long enough cycle it is feasible with a note, with zero
+    tolerances (or far beyond them) infeasible with its reason."""
+    speeds = np.concatenate([np.linspace(0.0, 20.0, 41), [22.5], np.full(2000, 22.5), np.linspace(22.5, 0.0, 27)])
+    cycle = hevjax.Cycle(name="kick", speed=speeds, slope=np.zeros(speeds.size))
+    sol = hevjax.simulate(params, hevjax.Thermal(), hevjax.batch_cycles([cycle]))
+    s = sol.summary
+    assert int(s.unmet_steps[0]) == 1
+    assert float(s.unmet_distance[0]) > 0 and 0 < float(s.speed_deficit_max[0]) < 1.0
+    summary = hevjax.run_strategy(params, hevjax.Thermal(), [cycle], name="thermal")
+    row = summary.per_cycle["kick"]
+    assert summary.feasible and row["feasible"] and row["trace_miss_within_tolerance"]
+    assert "within the trace-miss tolerance" in row["trace_miss_note"] and summary.trace_miss_cycles == ["kick"]
+    strict = eqx.tree_at(lambda p: p.trace_miss, params,
+                         hevjax.TraceMissTolerance(distance_fraction=jnp.asarray(0.0), time_fraction=jnp.asarray(0.0),
+                                                   speed=jnp.asarray(0.0)))
+    summary = hevjax.run_strategy(strict, hevjax.Thermal(), [cycle], name="thermal")
+    assert not summary.feasible and summary.infeasible_cycles == ["kick"]
+    assert "beyond the trace-miss tolerance" in summary.per_cycle["kick"]["infeasible_reasons"][0]
+    # 0 to 40 m/s in 4 s: a speed shortfall far beyond 1 m/s
+    fast = np.concatenate([[0.0, 10.0, 20.0, 30.0, 40.0], np.full(600, 40.0)])
+    hard = hevjax.Cycle(name="hard", speed=fast, slope=np.zeros(fast.size))
+    summary = hevjax.run_strategy(params, hevjax.Thermal(), [hard], name="thermal")
+    assert not summary.feasible and summary.per_cycle["hard"]["trace_miss_speed_mps"] > 1.0

@@ -97,10 +97,18 @@ def _ecms(params, cycles, strategy_config, progress):
     from ..model._config import load_strategy_config
 
     e = load_strategy_config(strategy_config).ecms
-    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params, progress=progress)[0]
+    s0, s0_cached = _ecms_s0(params, e, progress)
     ctrl = ECMS(s0=jnp.asarray(s0), kp=jnp.asarray(e.kp), psi=jnp.asarray(e.psi), n_torques=e.torques)
     return ctrl, False, dict(s0=s0, s0_source="auto: mean PMP factor, reference cycles" if e.s0 is None else "config",
-                             kp=e.kp, psi_kg_per_event=e.psi)
+                             s0_cached=s0_cached, kp=e.kp, psi_kg_per_event=e.psi)
+
+
+def _ecms_s0(params, spec, progress):
+    """``(s0, came from the cache)``: the config's s0, or the cached mean PMP factor (``None`` for a config value)."""
+    if spec.s0 is not None:
+        return spec.s0, None
+    s0, _, cached = cached_ecms_factor(params, progress=progress)
+    return s0, cached
 
 
 def _ecms_predictive(params, cycles, strategy_config, progress):
@@ -109,13 +117,13 @@ def _ecms_predictive(params, cycles, strategy_config, progress):
     from ..strategies._ecms_predictive import PredictiveECMS
 
     e = load_strategy_config(strategy_config).ecms_predictive
-    s0 = e.s0 if e.s0 is not None else cached_ecms_factor(params, progress=progress)[0]
+    s0, s0_cached = _ecms_s0(params, e, progress)
     table, path, cached = cached_lookahead_table(params, horizon_s=e.horizon_s)
     f = jnp.asarray
     ctrl = PredictiveECMS(s0=f(s0), kp=f(e.kp), psi=f(e.psi), lookahead_weight=f(e.lookahead_weight), table=table,
                           n_torques=e.torques)
     return ctrl, False, dict(s0=s0, s0_source="auto: mean PMP factor, reference cycles" if e.s0 is None else "config",
-                             kp=e.kp, psi_kg_per_event=e.psi, lookahead_weight=e.lookahead_weight,
+                             s0_cached=s0_cached and cached, kp=e.kp, psi_kg_per_event=e.psi, lookahead_weight=e.lookahead_weight,
                              horizon_s=e.horizon_s, lookahead_table=path, lookahead_cached=cached)
 
 
@@ -127,7 +135,7 @@ def _sdp(params, cycles, strategy_config, progress, sdp_map=None):
     if sdp_map is not None:  # a map file given by the user: verified, never re-solved
         m = load_sdp_map(sdp_map, params)
         return SDP(map=m), False, dict(alpha=float(m.alpha), beta_kg_per_event=float(m.beta), map=str(sdp_map),
-                                       map_cached=False, map_iterations=int(m.iterations), map_result=result_code(m.result))
+                                       map_cached=False, map_source="file", map_iterations=int(m.iterations), map_result=result_code(m.result))
     report = None if progress is None else (
         lambda it, imp: progress(f"policy iteration {int(it)}, cost improvement {float(imp):.2e} kg"))
     m, path, was_cached = cached_sdp_map(params, spec, progress=report)
