@@ -1,4 +1,4 @@
-"""What the command gives a user besides numbers (issue 20): --version, the provenance of every
+"""What the command gives a user besides numbers: --version, the provenance of every
 JSON, progress bars only on a terminal, --csv and the library's records, --plot."""
 
 import csv
@@ -183,3 +183,22 @@ def test_plot_options_are_checked(capsys):
     assert "--plot-cycle 'nedc' without --plot" in capsys.readouterr().err
     assert main(["simulate", "--cycles", "nedc", "--plot", "/tmp/x.png", "--plot-cycle", "udds"]) == 2
     assert "--plot-cycle 'udds'; allowed: a cycle of the run: nedc" in capsys.readouterr().err
+
+
+def test_a_warm_compare_says_its_work_came_from_the_cache(tmp_path):
+    """Two runs of the command in one cache folder: the first says what it computed and compiled, the
+    second that the co-states and the programs came from the cache, with no word of compiling."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, HEVJAX_CACHE_DIR=str(tmp_path / "cache"), HEVJAX_COMPILATION_CACHE="1",
+               HEVJAX_PROGRESS="lines")
+    argv = [sys.executable, "-m", "hevjax", "compare", "--strategies", "thermal,pmp", "--cycles", "nedc"]
+    first, second = (subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+                     for _ in range(2))
+    assert first.returncode == 0 and second.returncode == 0, first.stderr + second.stderr
+    assert "the co-states computed in" in first.stderr and "compiled" in first.stderr
+    assert "the co-states from the cache" in second.stderr and "loaded from the cache" in second.stderr
+    for word in ("first use", "compiling", "compiled", "computed"):
+        assert word not in second.stderr, second.stderr
