@@ -1,6 +1,6 @@
 """The clutch-slip launch and the trace misses that remain: what docs/validation.md, "Launch", shows.
 
-    python experiments/launch_report.py [--json launch.json]
+    python experiments/launch_report.py [--json launch.json] [--smoke]
 
 1. Every step of the pure-thermal car whose wheel demand is still unmet (the shipped cycles and
    random100), with its cause: the gear the study's shift law holds, the engine speed and torque
@@ -65,10 +65,10 @@ def misses(params, cycles):
     return rows
 
 
-def sensitivity(params, wltc, random100, shipped):
+def sensitivity(params, wltc, random100, shipped, speeds=LAUNCH_RPM):
     """Thermal fuel and unmet seconds for each launch speed (one compilation per cycle set)."""
     out = []
-    for rpm in LAUNCH_RPM:
+    for rpm in speeds:
         p = eqx.tree_at(lambda q: q.engine.launch_speed, params, jnp.asarray(rpm * RPM))
         row = dict(launch_rpm=rpm)
         for name, cycles in (("wltc_class3b", wltc), ("random100", random100), ("shipped", shipped)):
@@ -84,13 +84,14 @@ def sensitivity(params, wltc, random100, shipped):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--smoke", action="store_true", help="two shipped cycles and two random100 cycles, two launch speeds")
     args = ap.parse_args()
     params = hevjax.load_vehicle()
-    shipped = hevjax.load_cycles(",".join(hevjax.shipped_cycles()))
-    random100 = hevjax.load_cycles("random100")
+    shipped = hevjax.load_cycles("us06,nedc" if args.smoke else ",".join(hevjax.shipped_cycles()))
+    random100 = hevjax.load_cycles("random100")[:2] if args.smoke else hevjax.load_cycles("random100")
     wltc = hevjax.load_cycles("wltc_class3b")
     rows = misses(params, shipped) + misses(params, random100)
-    sens = sensitivity(params, wltc, random100, shipped)
+    sens = sensitivity(params, wltc, random100, shipped, LAUNCH_RPM[::3] if args.smoke else LAUNCH_RPM)
     print("| cycle | step | km/h | m/s^2 | gear | engine rpm | engine N m | unmet wheel N m | speed shortfall m/s | cause |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:

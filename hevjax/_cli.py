@@ -724,6 +724,19 @@ def _shared_options() -> dict:
     }
 
 
+COLUMNS_LEGEND = """columns of the summary table (JSON and CSV names in brackets):
+  l/100km      fuel over the set, total fuel / total distance (fuel_l_per_100km)
+  corrected    the same, SOC-corrected to zero SOC deviation (fuel_l_per_100km_corrected)
+  mean         mean of the per-cycle corrected figures (fuel_l_per_100km_corrected_cycle_mean)
+  events/min   engine starts and stops per minute (engine_events_per_min)
+  final SOC %  mean final SOC (final_soc_mean)
+  gain %       corrected fuel saved against pure thermal, total and mean of cycles
+               (gain_vs_thermal_pct, gain_vs_thermal_pct_cycle_mean)
+  eta_pt %     average powertrain efficiency, fuel and battery to wheels (eta_powertrain)
+  Z_dir %      share of the fuel energy through the direct pathway (z_direct)
+  dwell<20s %  share of engine dwell times below 20 s (short_dwell_share)
+  unmet s      seconds of unmet wheel demand, judged by the trace-miss tolerance (unmet_s)"""
+
 RUN = ("cycles", "config", "strategy_config", "json", "csv", "plot", "plot_cycle", "quiet", "map", "resample", "strict",
        "allow_infeasible")
 SWEEP = ("cycles", "config", "json", "csv", "quiet", "resample", "strict")
@@ -828,7 +841,8 @@ def build_parser() -> argparse.ArgumentParser:
     shared = _shared_options()
     for path, help_text, handler, options, own in _commands():
         if len(path) == 1:
-            p = top.add_parser(path[0], help=help_text)
+            p = top.add_parser(path[0], help=help_text, epilog=COLUMNS_LEGEND if path[0] in ("compare", "simulate")
+                               else None, formatter_class=argparse.RawDescriptionHelpFormatter)
         else:
             if path[0] not in groups:
                 g = top.add_parser(path[0], help=GROUPS[path[0]])

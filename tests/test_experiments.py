@@ -27,6 +27,7 @@ SMOKE = {
     "dp_examples.py": ["--smoke"],
     "dwell_dp_report.py": ["--smoke", "--out", "{tmp}/dwell.json"],
     "heuristic_assist_report.py": ["--smoke", "--out", "{tmp}/assist.json"],
+    "launch_report.py": ["--smoke", "--json", "{tmp}/launch.json"],
     "ecms_report.py": ["--smoke", "--out", "{tmp}"],
     "generalisation_report.py": ["--smoke", "--out", "{tmp}/generalisation.json"],
     "results_tables.py": [str(ROOT / "docs" / "study")],

@@ -240,17 +240,22 @@ def test_shipped_strategy_config_identical_to_configs_dir():
 
 def test_cli_compare_json(tmp_path, capsys):
     out = tmp_path / "cmp.json"
-    # the thermal vehicle cannot follow 3 s of artemis_urban's launches: flagged, exit code 3
-    assert main(["compare", "--strategies", "thermal,heuristic", "--cycles", "nedc,artemis_urban", "--json", str(out),
+    # a 3.5 m/s^2 kick at 72 km/h: the engine alone falls 1.9 m/s short in one step, beyond the
+    # trace-miss tolerance (1 m/s): flagged, exit code 3; the hybrid meets it
+    speed = np.concatenate([np.linspace(0.0, 20.0, 41), [23.5], np.full(60, 23.5), np.linspace(23.5, 0.0, 25)])
+    kick = tmp_path / "kick.csv"
+    kick.write_text("time_s,speed_kmh\n" + "".join(f"{t},{float(v) * 3.6!r}\n" for t, v in enumerate(speed)))
+    assert main(["compare", "--strategies", "thermal,heuristic", "--cycles", f"nedc,{kick}", "--json", str(out),
                  "--quiet"]) == 3
     data = json.loads(out.read_text())
-    assert data["strategies"]["thermal"]["infeasible_cycles"] == ["artemis_urban"]
+    assert data["strategies"]["thermal"]["infeasible_cycles"] == ["kick"]
+    assert "beyond the trace-miss tolerance" in data["strategies"]["thermal"]["per_cycle"]["kick"]["infeasible_reasons"][0]
     assert data["strategies"]["heuristic"]["feasible"] is True
     keys = {"fuel_l_per_100km", "fuel_l_per_100km_corrected", "engine_events_per_min", "final_soc_mean",
             "final_soc_min", "soc_min", "soc_max", "gain_vs_thermal_pct", "per_cycle"}
     assert set(data["strategies"]) == {"thermal", "heuristic"}
     for r in data["strategies"].values():
-        assert keys <= set(r) and set(r["per_cycle"]) == {"nedc", "artemis_urban"}
+        assert keys <= set(r) and set(r["per_cycle"]) == {"nedc", "kick"}
     assert data["strategies"]["thermal"]["gain_vs_thermal_pct"] == 0.0
     assert data["strategies"]["heuristic"]["gain_vs_thermal_pct"] > 5
     printed = capsys.readouterr().out

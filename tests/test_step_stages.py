@@ -1,9 +1,10 @@
 """The two-stage step (drive_stage, battery_stage) reproduces the single-function step bit for bit.
 
-The reference ``_old_step`` is a verbatim copy of ``hevjax._powertrain.step`` before the split.
+The reference ``_old_step`` is a copy of ``hevjax._powertrain.step`` before the split, with the
+clutch-slip launch added in the same single function.
 Eagerly every field is identical bit for bit. Under ``jit`` over a batch of candidates the integer
-and boolean fields are identical and the floats within a few units in the last place: since issue 17
-the drive stage reads the fuel map at the speed of a running engine, which is the same for every
+and boolean fields are identical and the floats within a few units in the last place: the drive
+stage reads the fuel map at the speed of a running engine, which is the same for every
 candidate of a step, so XLA evaluates the bilinear formula with that speed's weights once per step,
 and may round (contract multiply-adds) differently from the per-candidate formula of the old step.
 """
@@ -35,7 +36,7 @@ from hevjax._powertrain import (
 
 
 def _old_step(params, state, control, demand):
-    """Verbatim copy of the step before it was split in two stages (the reference)."""
+    """The step before it was split in two stages, with the launch (the reference)."""
     tr, en, mo, ba = params.transmission, params.engine, params.motor, params.battery
     dt = params.time_step
     wheel_torque, wheel_speed = wheel_demand(params, demand)
@@ -50,9 +51,13 @@ def _old_step(params, state, control, demand):
     running = on & engaged
     idle = on & ~engaged
     geared_speed = wheel_speed * engine_ratio
-    engine_speed = jnp.where(running, jnp.maximum(geared_speed, en.idle_speed), jnp.where(idle, en.idle_speed, 0.0))
-    t_max = engine_max_torque(params, engine_speed)
+    low = jnp.maximum(geared_speed, en.idle_speed)
+    t_low, t_launch = engine_max_torque(params, low), engine_max_torque(params, en.launch_speed)
     requested = control.engine_torque
+    # the clutch-slip launch (added to the copy): beyond the torque at max(geared, idle), the launch speed
+    launching = (geared_speed < en.launch_speed) & (t_launch > t_low) & (requested > t_low)
+    engine_speed = jnp.where(running, jnp.where(launching, en.launch_speed, low), jnp.where(idle, en.idle_speed, 0.0))
+    t_max = engine_max_torque(params, engine_speed)
     engine_torque = jnp.where(running, jnp.clip(requested, 0.0, t_max), 0.0)
     saturated = running & (requested > t_max)
     cutoff = (engine_torque <= 0) & (wheel_torque <= 0)

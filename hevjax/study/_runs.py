@@ -224,6 +224,21 @@ def run_strategy(params, controller: AbstractController, cycles: list, *, name: 
     return out.annotate(wall_s=time.perf_counter() - t0)
 
 
+def _judge_trace_miss(params, s: dict, i: int):
+    """``(figures, note or None, reasons)`` of cycle ``i``'s trace miss (:func:`hevjax.trace_miss`):
+    within the vehicle's tolerance a note, beyond it an infeasibility reason."""
+    dt = float(params.time_step)
+    miss = trace_miss(params, float(s["unmet_steps"][i] * dt), float(s["distance"][i]), float(s["duration"][i]),
+                      float(s["unmet_distance"][i]), float(s["unmet_delay"][i]), float(s["speed_deficit_max"][i]))
+    if miss["unmet_s"] == 0:
+        return miss, None, []
+    text = trace_miss_text(params, miss)
+    if miss["within_tolerance"]:
+        return miss, f"{text}: within the trace-miss tolerance, the cycle counts as driven", []
+    return miss, None, [f"{text}: beyond the trace-miss tolerance; engine and motor at their limits "
+                        "(SOC window included) could not drive the cycle"]
+
+
 def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | None = None) -> StrategySummary:
     """The study's figures from summaries of runs from several initial SOCs (leading axis:
     run; run 0 is the nominal one), as a :class:`hevjax.StrategySummary` (see :func:`run_strategy`)."""
@@ -243,20 +258,10 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
     info = dict(info or {})
     optimum_ok = info.pop("optimum_feasible", None)
     optimum_why = info.pop("optimum_reason", None)
-    dt = float(params.time_step)
     rows = {}
     for i, c in enumerate(cycles):
-        reasons, undefined = [], {}
-        miss = trace_miss(params, float(s["unmet_steps"][i] * dt), float(s["distance"][i]), float(s["duration"][i]),
-                          float(s["unmet_distance"][i]), float(s["unmet_delay"][i]), float(s["speed_deficit_max"][i]))
-        miss_note = None
-        if miss["unmet_s"] > 0:
-            text = trace_miss_text(params, miss)
-            if miss["within_tolerance"]:
-                miss_note = f"{text}: within the trace-miss tolerance, the cycle counts as driven"
-            else:
-                reasons.append(f"{text}: beyond the trace-miss tolerance; engine and motor at their limits "
-                               "(SOC window included) could not drive the cycle")
+        undefined = {}
+        miss, miss_note, reasons = _judge_trace_miss(params, s, i)
         optimum_failed = optimum_ok is not None and not optimum_ok[i]
         if optimum_failed:
             reasons.append(optimum_why[i])
@@ -270,9 +275,8 @@ def summarize_runs(params, cycles: list, runs: dict, *, name: str, info: dict | 
             dwell_times=int(dwells[i]), short_dwell_times=int(s["short_dwells"][i]),
             unmet_s=float(s["unmet_steps"][i] * float(params.time_step)),
             unmet_energy_kj=float(s["unmet_energy"][i] / 1e3),
-            trace_miss_distance_m=miss["distance_m"], trace_miss_distance_fraction=miss["distance_fraction"],
-            trace_miss_delay_s=miss["delay_s"], trace_miss_time_fraction=miss["time_fraction"],
-            trace_miss_speed_mps=miss["speed_mps"], trace_miss_within_tolerance=miss["within_tolerance"],
+            **{f"trace_miss_{k}": miss[k] for k in ("distance_m", "distance_fraction", "delay_s", "time_fraction",
+                                                    "speed_mps", "within_tolerance")},
             trace_miss_note=miss_note, clutch_slip_kj=float(s["slip_energy"][i] / 1e3),
             infeasible_steps=int(s["infeasible_steps"][i]), saturated_steps=int(s["saturated_steps"][i]),
             status=Status.describe(int(s["status"][i])),
