@@ -62,8 +62,8 @@ _counts_lock = threading.Lock()
 
 def program_counts() -> dict:
     """How many kept programs this process has prepared so far: ``loaded`` (the executable read back
-    from the cache folder), ``compiled`` (compiled here, from JAX's compilation cache or not) and, of
-    those, ``traced`` (traced here: no kept program). Differences of two calls tell what a phase did."""
+    from the cache folder, or from JAX's compilation cache), ``compiled`` (compiled by XLA here) and
+    ``traced`` (traced here: no kept program). Differences of two calls tell what a phase did."""
     with _counts_lock:
         return {k: _counts[k] for k in ("loaded", "compiled", "traced")}
 
@@ -268,7 +268,7 @@ def _prepare(fn, args, kwargs, arrays, folder, key):
     compiled = _load_executable(exe_path) if os.path.exists(exe_path) else None
     if compiled is None:
         compiled, from_jax_cache = _compile(exported, arrays)
-        _count("compiled")
+        _count("loaded" if from_jax_cache else "compiled")
         if not from_jax_cache:
             _keep_executable(exe_path, compiled)
     else:
