@@ -214,8 +214,8 @@ class VehicleSpec:
     motor: MotorSpec
     battery: BatterySpec
     simulation: SimulationSpec
+    trace_miss: TraceMissSpec
     source: str
-    trace_miss: TraceMissSpec = None
 
 
 # ------------------------------------------------------------------- schema
