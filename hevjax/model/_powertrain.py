@@ -276,6 +276,13 @@ def _launch_speeds(params: VehicleParams, geared_speed):
     return speed, t_max, t_launch, (geared_speed < e.launch_speed) & (t_launch > t_max)
 
 
+def _fuel_at(params: VehicleParams, launching, low_speed, torque):
+    """Fuel rate at ``torque`` and the launch speed where ``launching``, else ``low_speed``: each map read
+    at a speed that is the same for every candidate of a step, so XLA finds its speed weights once per step."""
+    return jnp.where(launching, engine_fuel_rate(params, params.engine.launch_speed, torque),
+                     engine_fuel_rate(params, low_speed, torque))
+
+
 def engine_torque_limit(params: VehicleParams, wheel_speed, gear):
     """The most crankshaft torque the engine can give at ``wheel_speed`` (rad/s) in ``gear`` (N m):
     ``T_max`` at :func:`engine_speed`, or at the launch speed where the clutch may slip there."""
@@ -395,7 +402,7 @@ def drive_stage(params: VehicleParams, control: Control, demand: Demand) -> Driv
     saturated = running & (requested > t_max)
     cutoff = (engine_torque <= 0) & (wheel_torque <= 0)
     fuel_rate = jnp.where(idle, en.idle_fuel_rate,
-                          jnp.where(running & ~cutoff, engine_fuel_rate(params, running_speed, engine_torque), 0.0))
+                          jnp.where(running & ~cutoff, _fuel_at(params, launching, low_speed, engine_torque), 0.0))
 
     # motor path: the rest of the wheel torque, brakes for what the motor cannot absorb
     motor_ratio = tr.motor_coupling_ratio * tr.differential_ratio
