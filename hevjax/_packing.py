@@ -23,6 +23,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 LANE_QUANTUM = 100  # lane lengths are multiples of this many steps (shapes recur across cycle sets)
+CYCLE_QUANTUM = 4  # the cycle axis (per part) is a multiple of this many cycles, for the same reason
 
 
 class PackedBatch(eqx.Module):
@@ -33,6 +34,8 @@ class PackedBatch(eqx.Module):
     Per lane step (``lanes x lane_steps``): ``cycle`` (its cycle, -1 in a lane's unused tail),
     ``step`` (the step of that cycle) and ``slot`` (the cycle's place in its lane). Per cycle:
     ``lane``/``slot_of`` (where its totals are recorded). ``slots`` (static): cycles per lane, at most.
+    The cycle count is a multiple of ``CYCLE_QUANTUM`` and ``n_samples`` is ``lane_steps + 1``, so
+    that cycle sets of one lane layout share one program.
     """
 
     speed: Float[Array, "cycle n_samples"]
@@ -97,8 +100,9 @@ def pack_cycles(cycles: list, *, lane_steps: int | None = None, parts: int = 1,
     groups = [lanes[p::parts] for p in range(parts)]  # round robin: the parts' loads stay close
     per_part = max(len(g) for g in groups)
     n_cycles = max(sum(len(lane) for lane in g) for g in groups)
+    n_cycles = -(-n_cycles // CYCLE_QUANTUM) * CYCLE_QUANTUM
     slots = max(len(lane) for lane in lanes)
-    samples = int(n.max()) + 1
+    samples = length + 1  # every lane length has one sample count (the samples after a cycle's end repeat its last)
     out = []
     for g in groups:
         idx = np.array([i for lane in g for i in lane], int)

@@ -12,12 +12,13 @@ import pytest
 import hevjax
 from hevjax import _cache
 from hevjax._cli import main
-from conftest import restore_session_compilation_cache
+from conftest import restore_session_compilation_cache, session_compilation_cache
 
 
 @pytest.fixture
 def restore_session_cache(tmp_path_factory):
-    yield
+    """The session's compilation cache folder; it is on again after the test."""
+    yield session_compilation_cache()
     restore_session_compilation_cache()
 
 
@@ -149,3 +150,23 @@ def test_pmp_costates_are_cached_by_vehicle_cycles_and_options(params, tmp_path,
         assert not hevjax.cached_pmp_solve(params, cycles, **options)[2]
     with pytest.raises(ValueError, match=r"pmp_solve options \['iteration'\]; allowed: \["):
         hevjax.cached_pmp_solve(params, cycles, iteration=3)
+
+
+def test_cache_off_compiles_and_writes_nothing(tmp_path):
+    """The cache off, in a fresh process (the test session's cache is on): the command compiles,
+    writes no program, and prints the figures of a run with the cache."""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, HEVJAX_CACHE_DIR=str(tmp_path / "cache"), HEVJAX_COMPILATION_CACHE="0",
+               HEVJAX_PROGRESS="lines")
+    argv = ["simulate", "--strategy", "thermal", "--cycles", "nycc"]
+    done = subprocess.run([sys.executable, "-m", "hevjax", *argv, "--json", "off.json"], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert not (tmp_path / "cache" / "xla").exists()
+    assert main([*argv, "--json", str(tmp_path / "on.json"), "--quiet"]) == 0
+    off, on = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("off", "on"))
+    for key in ("fuel_l_per_100km", "fuel_g", "final_soc_mean", "engine_events_per_min", "per_cycle"):
+        assert off[key] == on[key], key

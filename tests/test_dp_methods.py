@@ -61,8 +61,10 @@ def _model_3d(x, u, w):
 @given(n=st.integers(1, 3), weights=st.lists(st.floats(-1.5, 1.5), min_size=9, max_size=9),
        x0=st.tuples(st.integers(0, 2), st.integers(0, 2), st.integers(0, 2)))
 def test_3d_equals_brute_force(method, store, n, weights, x0):
-    w = jnp.asarray(np.reshape(weights, (3, 3))[:n])
-    sol = _solve_3d(w, jnp.asarray(x0, float), method, store)
+    # the horizon padded to 3 steps, the steps past n masked: one program for every n (tests/test_dp.py:
+    # a masked step is the identity)
+    w = jnp.asarray(np.reshape(weights, (3, 3)))
+    sol = _solve_3d(w, jnp.arange(3) < n, jnp.asarray(x0, float), method, store)
     wn = np.reshape(weights, (3, 3))
 
     def step(x, j, k):
@@ -78,10 +80,11 @@ def test_3d_equals_brute_force(method, store, n, weights, x0):
 
 
 @functools.partial(jax.jit, static_argnames=("method", "store"))
-def _solve_3d(w, x0, method, store):
+def _solve_3d(w, mask, x0, method, store):
     grids = (jnp.arange(3.0), jnp.arange(3.0), jnp.arange(3.0))
     target = (jnp.array([1.0, 0.0, 0.0]), jnp.array([2.0, 1.0, 2.0]))
-    return dp.dp_solve(_model_3d, grids, jnp.asarray(MOVES_3D), w, target, x0, boundary=method, store=store)
+    return dp.dp_solve(_model_3d, grids, jnp.asarray(MOVES_3D), w, target, x0, mask=mask, boundary=method,
+                       store=store)
 
 
 def _model_1d(x, u, exo):
@@ -107,16 +110,16 @@ def test_1d_equals_brute_force_every_method(method, store, n, weights, x0, goal,
         cost = (u - 0.3 * weights[k]) ** 2 + 0.1 * weights[k] * x
         return x + u, cost, (not bad[k, int(x)]) and 0 <= x + u <= 4
 
-    sol = _solve_1d(jnp.asarray(weights[:n]), jnp.asarray(bad[:n]), jnp.asarray([float(x0)]),
-                    jnp.asarray(float(goal)), method, store)
+    sol = _solve_1d(jnp.asarray(weights), jnp.asarray(bad), jnp.arange(5) < n, jnp.asarray([float(x0)]),
+                    jnp.asarray(float(goal)), method, store)  # 5 steps, those past n masked: one program
     expected = _enumerate(step, float(x0), 3, n, lambda x: x == goal)
     _assert_equals_enumeration(sol, expected)
 
 
 @functools.partial(jax.jit, static_argnames=("method", "store"))
-def _solve_1d(w, bad, x0, goal, method, store):
+def _solve_1d(w, bad, mask, x0, goal, method, store):
     return dp.dp_solve(_model_1d, (jnp.arange(5.0),), jnp.array([[-1.0], [0.0], [1.0]]), (w, bad),
-                       (goal[None], goal[None]), x0, boundary=method, store=store)
+                       (goal[None], goal[None]), x0, mask=mask, boundary=method, store=store)
 
 
 # --- a rule that gives way (dp.Prefer): brute force applies the rule per state -------------------
@@ -133,9 +136,9 @@ def _model_give_way(x, u, exo):
 
 
 @functools.partial(jax.jit, static_argnames=("method", "store", "memory_mb"))
-def _solve_give_way(w, rule, x0, goal, method, store, memory_mb=16.0):
+def _solve_give_way(w, rule, mask, x0, goal, method, store, memory_mb=16.0):
     return dp.dp_solve(_model_give_way, (jnp.arange(5.0),), jnp.array([[-1.0], [0.0], [1.0]]), (w, rule),
-                       (goal[None], goal[None]), x0, boundary=method, store=store, memory_mb=memory_mb)
+                       (goal[None], goal[None]), x0, mask=mask, boundary=method, store=store, memory_mb=memory_mb)
 
 
 @pytest.mark.parametrize("store", ["cost_to_go", "policy"])
@@ -162,12 +165,13 @@ def test_prefer_gives_way_as_brute_force_does(method, store, n, weights, x0, goa
         gives_way = not any(preferred(x, v, k) for v in controls)
         return x + u, cost, feasible(x, u, k) if gives_way else preferred(x, u, k)
 
-    sol = _solve_give_way(jnp.asarray(weights[:n]), jnp.asarray(rule[:n]), jnp.asarray([float(x0)]),
+    steps = jnp.arange(5) < n  # 5 steps, those past n masked: one program for every n
+    sol = _solve_give_way(jnp.asarray(weights), jnp.asarray(rule), steps, jnp.asarray([float(x0)]),
                           jnp.asarray(float(goal)), method, store)
     expected = _enumerate(step, float(x0), 3, n, lambda x: x == goal)
     _assert_equals_enumeration(sol, expected)
     # controls in chunks of one: the rule's "any preferred" still sees every control
-    chunked = _solve_give_way(jnp.asarray(weights[:n]), jnp.asarray(rule[:n]), jnp.asarray([float(x0)]),
+    chunked = _solve_give_way(jnp.asarray(weights), jnp.asarray(rule), steps, jnp.asarray([float(x0)]),
                               jnp.asarray(float(goal)), method, store, memory_mb=1e-6)
     np.testing.assert_array_equal(np.asarray(chunked.controls), np.asarray(sol.controls))
     assert float(chunked.total_cost) == float(sol.total_cost) or np.isinf(expected)

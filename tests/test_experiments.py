@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import cache_folder_sharing_programs
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -46,7 +47,8 @@ def test_every_experiment_script_has_a_smoke_path():
 @pytest.mark.parametrize("script", sorted(SMOKE))
 def test_experiment_runs_its_cheapest_path(script, tmp_path):
     args = [a.format(tmp=tmp_path) for a in SMOKE[script]]
-    env = dict(os.environ, PYTHONPATH=str(ROOT), HEVJAX_CACHE_DIR=str(tmp_path / "cache"), MPLBACKEND="Agg")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), HEVJAX_CACHE_DIR=cache_folder_sharing_programs(tmp_path / "cache"),
+               MPLBACKEND="Agg")
     out = subprocess.run([sys.executable, str(ROOT / "experiments" / script), *args], capture_output=True,
                          text=True, cwd=tmp_path, env=env, timeout=900)
     assert out.returncode == 0, f"{script} {args}: exit {out.returncode}\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}"

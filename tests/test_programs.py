@@ -19,6 +19,12 @@ from hevjax._simulate import _simulate_initial_soc
 
 @pytest.fixture
 def folder(tmp_path, monkeypatch):
+    """A private folder of kept programs, with JAX's compilation cache off (the test session's is back
+    after the test): every executable is compiled here, as in a first process."""
+    from jax._src import compilation_cache
+
+    jax.config.update("jax_compilation_cache_dir", None)
+    compilation_cache.reset_cache()
     monkeypatch.setattr(_programs, "_state", {"folder": str(tmp_path)})
     monkeypatch.setattr(_programs, "_memory", collections.OrderedDict())
     return tmp_path

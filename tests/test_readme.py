@@ -1,5 +1,6 @@
 """The README as a user meets it: its library example runs from any folder, and every command it
-shows exits 0 on the shipped data (the quick ones here, the long ones in the slow set)."""
+shows exits 0 on the shipped data (the quick ones here, the long ones in the slow set, the hour-long
+study with its regret tables in the study set)."""
 
 import os
 import pathlib
@@ -32,7 +33,8 @@ def _params():
     out = []
     for command in readme_commands():
         quick = command.startswith(QUICK)
-        out.append(pytest.param(command, id=command[:70], marks=() if quick else pytest.mark.slow))
+        mark = () if quick else pytest.mark.study if "--regret" in command else pytest.mark.slow
+        out.append(pytest.param(command, id=command[:70], marks=mark))
     return out
 
 

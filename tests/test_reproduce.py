@@ -1,4 +1,5 @@
-"""`hevjax reproduce` end to end (slow: about 20 minutes on 2 cores)."""
+"""`hevjax reproduce` end to end (slow set: the study, about 20 minutes on 2 cores; study set: with
+the regret tables, about an hour)."""
 
 import json
 import os
@@ -29,7 +30,7 @@ def test_reproduce_writes_every_table_and_figure(tmp_path):
                 "gain_vs_thermal_pct", "gain_vs_thermal_pct_cycle_mean"} <= set(r)
 
 
-@pytest.mark.slow
+@pytest.mark.study
 def test_reproduce_with_regret_writes_the_regret_table(tmp_path):
     """About an hour on 2 cores: the DP under the rules on random100, twice."""
     from hevjax._cli import main

@@ -37,6 +37,7 @@ from hypothesis import strategies as st
 import hevjax
 from hevjax._cli import EXIT_INFEASIBLE, main
 from hevjax._cycles import Cycle
+from conftest import cache_folder_sharing_programs
 from hevjax._powertrain import Status
 
 N_STEPS = 60
@@ -372,7 +373,7 @@ def test_initial_soc_outside_the_window_is_refused(params):
 
 
 def test_sigint_exits_130_with_one_line(tmp_path):
-    env = dict(os.environ, HEVJAX_CACHE_DIR=str(tmp_path / "cache"))
+    env = dict(os.environ, HEVJAX_CACHE_DIR=cache_folder_sharing_programs(tmp_path / "cache"))
     proc = subprocess.Popen([sys.executable, "-m", "hevjax", "compare", "--strategies", "thermal,heuristic",
                              "--cycles", "random100"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env=env)

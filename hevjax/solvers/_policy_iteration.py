@@ -256,7 +256,7 @@ def evaluate_policy_krylov(mdp: AbstractMDP, policy, initial=None, *, tolerance:
 def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: float = 1e-9,
                      tie_tolerance: float = 1e-12, evaluation_tolerance: float = 1e-8, restart: int = 40,
                      max_restarts: int = 50, forcing: float = 0.05, initial_policy=None,
-                     progress=None, evaluation: str = "krylov") -> PISolution:
+                     progress=None, progress_args: tuple = (), evaluation: str = "krylov") -> PISolution:
     """Solve ``mdp`` by policy iteration (see the module docstring). ``tolerance`` and
     ``evaluation_tolerance`` are in the units of the cost (kg of fuel for hevjax's SDP).
 
@@ -269,8 +269,9 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
     evaluation is to ``evaluation_tolerance / 10``. ``restart`` and ``max_restarts``: the
     Krylov dimension of one GMRES cycle and the cycles at most per evaluation.
 
-    ``progress``: optional host callback ``progress(iteration, improvement)`` (via
-    ``jax.debug.callback``; not under ``vmap``).
+    ``progress``: optional host callback ``progress(*progress_args, iteration, improvement)`` (via
+    ``jax.debug.callback``; not under ``vmap``); ``progress_args``: arrays passed first (traced: a
+    token that picks the caller's callback keeps one program for every caller).
     """
     if evaluation not in EVALUATIONS:
         raise ValueError(f"evaluation {evaluation!r}; allowed: {', '.join(map(repr, EVALUATIONS))}")
@@ -303,7 +304,7 @@ def policy_iteration(mdp: AbstractMDP, *, max_iterations: int = 30, tolerance: f
         improvement = jnp.max(s["j"] - best)
         changed = jnp.sum(pi != s["pi"]).astype(jnp.int32)
         if progress is not None:
-            jax.debug.callback(progress, s["it"] + 1, improvement)
+            jax.debug.callback(progress, *progress_args, s["it"] + 1, improvement)
         # stable: no improvement of a policy evaluated to the tolerance (an inexact evaluation can leave
         # J below T J everywhere, no improvement in sight: it is evaluated again, to the tolerance)
         stable = (improvement <= tolerance) & (changed == 0) & (s["res"] <= evaluation_tolerance)

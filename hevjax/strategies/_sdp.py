@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import math
 import os
 
@@ -435,7 +436,8 @@ def sdp_map_from_solution(params, model, grid, tables, sol: PISolution, alpha, b
 
 
 def sdp_policy_iteration(mdp: HybridSDP, *, evaluation: str = SDP_EVALUATION, max_iterations: int = 40,
-                         tolerance: float = 1e-6, initial_policy=None, progress=None) -> PISolution:
+                         tolerance: float = 1e-6, initial_policy=None, progress=None,
+                         progress_args: tuple = ()) -> PISolution:
     """:func:`hevjax.policy_iteration` on the SDP with the settings of :func:`sdp_solve`:
     evaluation residual at most ``max(10 tolerance, 1e-8)`` at the end; ``evaluation``
     ``"krylov"`` (default: hevjax's GMRES stopped on the max-norm Bellman residual,
@@ -450,7 +452,36 @@ def sdp_policy_iteration(mdp: HybridSDP, *, evaluation: str = SDP_EVALUATION, ma
         raise ValueError(f"evaluation {evaluation!r}; allowed: 'krylov', 'jax-gmres'")
     return policy_iteration(mdp, max_iterations=max_iterations, tolerance=tolerance, restart=restart,
                             max_restarts=cycles, evaluation_tolerance=max(10 * tolerance, 1e-8),
-                            initial_policy=initial_policy, progress=progress, evaluation=evaluation)
+                            initial_policy=initial_policy, progress=progress, progress_args=progress_args,
+                            evaluation=evaluation)
+
+
+_PROGRESS: dict = {}  # token -> the progress callback of an sdp_solve under way (0: none)
+_PROGRESS_TOKENS = itertools.count(1)
+
+
+def _report_progress(token, iteration, improvement) -> None:
+    callback = _PROGRESS.get(int(token))
+    if callback is not None:
+        callback(iteration, improvement)
+
+
+def _solve_weights(mdp, alpha, beta, pi0, token, evaluation, max_iterations, tolerance, report):
+    """Policy iteration for one ``(alpha, beta)``: the problem and the weights are arguments (one
+    program for every weight and every grid of one shape); ``report``: call the progress callback
+    that ``token`` names."""
+    m = eqx.tree_at(lambda m: (m.alpha, m.beta), mdp, (alpha, beta))
+    return sdp_policy_iteration(m, evaluation=evaluation, max_iterations=max_iterations, tolerance=tolerance,
+                                initial_policy=pi0, progress=_report_progress if report else None,
+                                progress_args=(token,) if report else ())
+
+
+_SOLVE_STATICS = ("evaluation", "max_iterations", "tolerance", "report")
+_solve_one = jax.jit(_solve_weights, static_argnames=_SOLVE_STATICS)
+_solve_batch = jax.jit(jax.vmap(_solve_weights, in_axes=(None, 0, 0, None, None, None, None, None, None)),
+                       static_argnums=(5, 6, 7, 8))
+_build_sdp = jax.jit(build_sdp, static_argnames="n_torques")
+_initial_policy = jax.jit(lambda m: m.initial_policy())
 
 
 def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = None, *, alpha=10.0, beta=5e-4,
@@ -495,30 +526,33 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
                  f"the SDP on a {nx} x {nv} x {na} x 2 grid with {candidate_count(n_torques)} controls",
                  "use fewer SOC points, coarser speed or acceleration steps or fewer torques", memory_limit_gb)
     t0 = time.perf_counter()
-    mdp = jax.jit(build_sdp, static_argnames="n_torques")(params, model, grid, n_torques=n_torques)
+    mdp = _build_sdp(params, model, grid, n_torques=n_torques)
     tables = mdp.tables
     jax.block_until_ready(mdp)
     build_s = time.perf_counter() - t0
 
-    def one(m, a, b, pi0):  # the problem is an argument, not a constant baked into the program
-        m = eqx.tree_at(lambda m: (m.alpha, m.beta), m, (a, b))
-        return sdp_policy_iteration(m, evaluation=evaluation, max_iterations=max_iterations, tolerance=tolerance,
-                                    initial_policy=pi0, progress=None if batch else progress)
-
     t1 = time.perf_counter()
     dtype = grid.soc.dtype
-    pi0 = jax.jit(lambda m: m.initial_policy())(mdp)
+    pi0 = _initial_policy(mdp)
+    statics = dict(evaluation=evaluation, max_iterations=int(max_iterations), tolerance=float(tolerance))
     if a_arr.size == 1 or batch_mode == "sequential":
-        solve = jax.jit(one)
-        sols = []
-        for i, (a, b) in enumerate(zip(a_arr, b_arr)):
-            sols.append(jax.block_until_ready(solve(mdp, jnp.asarray(a, dtype), jnp.asarray(b, dtype), pi0)))
-            pi0 = sols[-1].policy  # warm start: neighbouring weights have close policies
-            if progress is not None and batch:
-                progress(i + 1, a_arr.size)
+        report = progress is not None and not batch
+        token = next(_PROGRESS_TOKENS) if report else 0
+        if report:
+            _PROGRESS[token] = progress
+        try:
+            sols = []
+            for i, (a, b) in enumerate(zip(a_arr, b_arr)):
+                sols.append(jax.block_until_ready(_solve_one(mdp, jnp.asarray(a, dtype), jnp.asarray(b, dtype), pi0,
+                                                             jnp.asarray(token, jnp.int32), report=report, **statics)))
+                pi0 = sols[-1].policy  # warm start: neighbouring weights have close policies
+                if progress is not None and batch:
+                    progress(i + 1, a_arr.size)
+        finally:
+            _PROGRESS.pop(token, None)
     elif batch_mode == "vmap":
-        stacked = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))(mdp, jnp.asarray(a_arr, dtype),
-                                                                     jnp.asarray(b_arr, dtype), pi0)
+        stacked = _solve_batch(mdp, jnp.asarray(a_arr, dtype), jnp.asarray(b_arr, dtype), pi0,
+                               jnp.asarray(0, jnp.int32), evaluation, int(max_iterations), float(tolerance), False)
         sols = [jax.tree_util.tree_map(lambda z, i=i: z[i], stacked) for i in range(a_arr.size)]
     else:
         raise ValueError(f"batch_mode {batch_mode!r}; allowed: 'sequential', 'vmap'")
