@@ -189,6 +189,8 @@ def pytest_terminal_summary(terminalreporter, config):
     total = getattr(config, "_hevjax_compiles", None) or _compiles
     figures = getattr(config, "_hevjax_figures", None) or _figures
     hits = total.get("hits", 0)
+    if not total.get("backend"):
+        return  # nothing compiled (a collection, or a run of pure-Python tests)
     terminalreporter.write_line(
         f"hevjax: {total.get('backend', 0) - hits} programs compiled by XLA, {hits} loaded from the run's "
         f"compilation cache, {total.get('traces', 0)} traces; compiled programs released {total.get('released', 0)} "

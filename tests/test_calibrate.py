@@ -136,6 +136,7 @@ def test_relaxed_heuristic_tends_to_the_exact_strategy(params, short, heuristic_
     assert float(t.engine_events) == pytest.approx(int(exact.engine_events[0]), abs=1e-3)
 
 
+@pytest.mark.slow  # 40 s; the relaxation of the heuristic is pinned in the fast set without the assist mode
 def test_relaxed_heuristic_tends_to_the_exact_strategy_in_assist_mode(params, short):
     """soc_high 0.47, soc_assist 0.48 from SOC 0.50: the assist mode sets, then resets on this part."""
     from hevjax._calibrate import HEURISTIC_SCALES, HeuristicRelaxation

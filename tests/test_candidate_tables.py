@@ -110,7 +110,8 @@ def short_cycles():
     return hevjax.batch_cycles([hevjax.load_cycle("tsdc_trip42648_realworld"), hevjax.load_cycle("japan_10_15")])
 
 
-@pytest.mark.parametrize("name", ["ecms", "ecms+dwell+noise", pytest.param("heuristic", marks=pytest.mark.slow),
+@pytest.mark.parametrize("name", ["ecms", pytest.param("ecms+dwell+noise", marks=pytest.mark.slow),
+                                  pytest.param("heuristic", marks=pytest.mark.slow),
                                   pytest.param("heuristic+dwell+deceleration", marks=pytest.mark.slow)])
 def test_precomputed_path_equals_step_by_step(params, short_cycles, name):
     ctrl = _controllers(params)[name]

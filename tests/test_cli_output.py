@@ -185,6 +185,7 @@ def test_plot_options_are_checked(capsys):
     assert "--plot-cycle 'udds'; allowed: a cycle of the run: nedc" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two cold subprocess runs
 def test_a_warm_compare_says_its_work_came_from_the_cache(tmp_path):
     """Two runs of the command in one cache folder: the first says what it computed and compiled, the
     second that the co-states and the programs came from the cache, with no word of compiling."""

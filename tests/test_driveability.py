@@ -26,18 +26,25 @@ class Script(hevjax.AbstractController):
         return hevjax.Control(engine_on=self.on[k], engine_torque=self.torque[k]), k + 1
 
 
+SAMPLES = 122  # every trace padded to this many samples (padded equals unpadded: tests/test_simulate.py),
+# so that the tests of one controller share its program
+
+
 def _script(on, torque=40.0):
     on = np.asarray(on, bool)
+    on = np.concatenate([on, np.zeros(max(SAMPLES - on.size, 0), bool)])  # past the trace: never read
     return Script(on=jnp.asarray(on), torque=jnp.full(on.shape, float(torque)))
 
 
 def _run(params, controller, speed_kmh, soc0=None):
     speed = np.asarray(speed_kmh, float) * KMH
     cycle = hevjax.Cycle(name="trace", speed=speed, slope=np.zeros_like(speed))
-    sol = hevjax.simulate(params, controller, hevjax.batch_cycles([cycle]), trajectory=True,
-                          initial_soc=soc0)
-    on = np.asarray(sol.trajectory.engine_on[0])
-    torque = np.asarray(sol.trajectory.engine_torque[0])
+    batch = hevjax.batch_cycles([cycle], length=max(SAMPLES, speed.size))
+    sol = hevjax.simulate(params, controller, batch, trajectory=True, initial_soc=soc0)
+    n = cycle.n_steps
+    assert not np.asarray(sol.mask[0, n:]).any()
+    on = np.asarray(sol.trajectory.engine_on[0, :n])
+    torque = np.asarray(sol.trajectory.engine_torque[0, :n])
     rules = {k: int(v[0]) for k, v in sol.summary.rules.items()}
     return on, torque, rules, sol.summary
 

@@ -26,7 +26,8 @@ def pull_away():
     return hevjax.Cycle("pull_away", v, np.zeros_like(v))
 
 
-@pytest.mark.parametrize("all_four", [False, True], ids=["dwell", "all four rules"])
+@pytest.mark.parametrize("all_four", [False, pytest.param(True, marks=pytest.mark.slow)],
+                         ids=["dwell", "all four rules"])  # all four: slow (40 s), the dwell alone pins the method
 def test_dwell_dp_equals_brute_force_over_every_control_sequence(params, pull_away, all_four):
     """Every candidate sequence (4^6) replayed through MinimumDwell (3 s), and through all four
     rules: the rules make each one legal (they override or give way where they must), so the
@@ -59,8 +60,10 @@ def nedc_part():
     return hevjax.Cycle("nedc_300", c.speed[:301], c.slope[:301])
 
 
-@pytest.mark.parametrize("all_four", [pytest.param(False, marks=pytest.mark.slow), True],
-                         ids=["dwell", "all four rules"])  # the dwell alone: slow, all four pin it too
+@pytest.mark.parametrize("all_four", [pytest.param(False, marks=pytest.mark.slow),
+                                      pytest.param(True, marks=pytest.mark.slow)],
+                         ids=["dwell", "all four rules"])  # slow (50 s each): the DP under the rules is pinned
+# against brute force in the fast set
 def test_replay_through_the_rule_is_the_dp_path_and_every_short_dwell_has_an_override(params, nedc_part, all_four):
     rules = _rules(20.0)
     if all_four:

@@ -58,6 +58,7 @@ def _rules(params, inner, dwell=20.0):
                                steep_deceleration=jnp.asarray(1.5))
 
 
+@pytest.mark.slow  # 50 s; the table and the weight sweep pin the predictive ECMS in the fast set
 def test_zero_lookahead_weight_is_ecms(params, small_table):
     batch = hevjax.batch_cycles([_cycle()])
     f = jnp.asarray

@@ -79,7 +79,8 @@ def _dwell(inner):
     return hevjax.MinimumDwell(inner=inner, min_dwell=_f(8.0), soc_margin=_f(0.02), steep_deceleration=_f(1.5))
 
 
-@pytest.mark.parametrize("name", ["thermal", "ecms+dwell", pytest.param("heuristic+dwell", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name", ["thermal", pytest.param("ecms+dwell", marks=pytest.mark.slow),
+                                  pytest.param("heuristic+dwell", marks=pytest.mark.slow)])  # thermal pins the packing
 def test_packed_equals_buckets(params, few, name):
     ecms = hevjax.ECMS(s0=_f(2.6), kp=_f(3.0), psi=_f(1e-4), n_torques=20)
     ctrl = {"thermal": hevjax.Thermal(), "ecms+dwell": _dwell(ecms),

@@ -54,6 +54,7 @@ def test_readme_command_exits_0(command, tmp_path):
     assert done.returncode == 0, f"{command}: exit {done.returncode}\n{done.stderr[-3000:]}"
 
 
+@pytest.mark.slow  # about 80 s of programs of its own; the README's quick commands run in the fast set
 def test_readme_library_example_runs_from_another_folder(tmp_path, monkeypatch, capsys):
     """The Python blocks, in order and in one namespace as a reader would paste them, from a folder
     that is not the checkout; their comments say what they print."""

@@ -117,6 +117,7 @@ def _check_run(params, name, sol):
     assert lo - 1e-12 <= float(s.soc_min[0]) and float(s.soc_max[0]) <= hi + 1e-12
 
 
+@pytest.mark.slow  # every strategy on hypothesis' traces, about 2 min; each strategy's window is pinned in the fast set
 @settings(max_examples=5, deadline=None)
 @given(accelerations=st.lists(st.floats(-3.0, 3.0), min_size=N_STEPS, max_size=N_STEPS),
        grades=st.lists(st.floats(-0.20, 0.20), min_size=4, max_size=4))

@@ -230,10 +230,12 @@ def two_devices(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # the two-device subprocess: about 3 minutes of programs of its own
 def test_two_forced_host_devices(two_devices):
     assert two_devices["device_count"] == 2 and two_devices["x64"]
 
 
+@pytest.mark.slow  # the two-device subprocess: about 3 minutes of programs of its own
 def test_sharded_ecms_sweep_equals_one_device(two_devices):
     assert two_devices["ecms_psi"] == [0.0, 2.5e-4, 1e-3]  # in order, the padded setting dropped
     events = two_devices["ecms_events"]
@@ -241,6 +243,7 @@ def test_sharded_ecms_sweep_equals_one_device(two_devices):
     assert two_devices["ecms_maxdiff"] <= 1e-12
 
 
+@pytest.mark.slow  # the two-device subprocess: about 3 minutes of programs of its own
 def test_odd_cycle_batch_sharded_equals_one_device(two_devices):
     assert two_devices["simulate_shape"] == [3, 3, 150]  # the dummy cycle is dropped
     assert two_devices["simulate_maxdiff"] <= 1e-12  # rows in the order of the cycles
@@ -249,10 +252,12 @@ def test_odd_cycle_batch_sharded_equals_one_device(two_devices):
     assert two_devices["initial_soc_maxdiff"] <= 1e-12
 
 
+@pytest.mark.slow  # the two-device subprocess: about 3 minutes of programs of its own
 def test_sharded_gradient_calibration_equals_one_device(two_devices):
     assert two_devices["gradient_maxdiff"] <= 1e-10
 
 
+@pytest.mark.slow  # the two-device subprocess: about 3 minutes of programs of its own
 def test_output_is_sharded_and_compiles_once(two_devices):
     assert two_devices["even_fuel_sharding"] == dict(devices=2, spec="P('batch',)")
     assert two_devices["padded_input_sharding"] == dict(devices=2, spec="P('batch',)")
@@ -260,6 +265,7 @@ def test_output_is_sharded_and_compiles_once(two_devices):
     assert two_devices["even_fuel_maxdiff"] <= 1e-12
 
 
+@pytest.mark.slow  # the two-device subprocess: about 3 minutes of programs of its own
 def test_no_sharded_program_holds_a_collective(two_devices):
     # every program compiled for both devices, the simulators, the sweeps, the initial-SOC runs, the
     # gradient's value-and-gradient and the small operations on their results: none waits on the
