@@ -9,10 +9,11 @@ compile time (first call less the best run) apart from the best run (``block_unt
 cycle-steps/s, the ratio new/previous and the largest difference of the summaries (each field
 relative to its largest value over the cycles, at least 1). The default revision is the HEAD
 before issue 17 ("today's" implementation of that issue). Both read the package data of this
-checkout (the copy's ``importlib.resources`` name ``hevjax``), except the strategy config: ECMS
-runs this checkout's k_p, psi and torques in both (the same computation: the difference is a
-check), the heuristic each revision's own shipped settings (its rule has changed since: an assist
-mode), so its difference is not a check. An older parser refuses sections added after it.
+checkout (the copy's ``importlib.resources`` name ``hevjax``), except the configs: the vehicle is
+each revision's own shipped one (an older parser refuses sections added after it, such as
+``trace_miss``), ECMS runs this checkout's k_p, psi and torques in both, the heuristic each
+revision's own shipped settings (its rule has changed since: an assist mode). The model has changed
+since (the launch from standstill), so the difference of the summaries is a figure, not a check.
 """
 
 import argparse
@@ -53,6 +54,12 @@ def previous_strategy_config(folder: str) -> str:
     return os.path.join(folder, "hevjax_prev", "data", "configs", "strategies.yaml")
 
 
+def previous_vehicle_config(folder: str) -> str:
+    """The copied revision's own shipped vehicle config (its parser refuses later sections, such as
+    ``trace_miss``)."""
+    return os.path.join(folder, "hevjax_prev", "data", "configs", "scenic.yaml")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--revision", default="b26feb5", help="git revision to compare with (default: before issue 17)")
@@ -79,7 +86,7 @@ def main():
         for name in args.strategies.split(","):
             runs = {}
             for label, pkg in (("new", hevjax), ("previous", prev)):
-                params = pkg.load_vehicle()
+                params = pkg.load_vehicle() if pkg is hevjax else pkg.load_vehicle(previous_vehicle_config(folder))
                 pcycles = load(pkg)
                 if name == "ecms":
                     e = hevjax.load_strategy_config().ecms

@@ -68,7 +68,7 @@ def random100(params, cycles, n_soc, n_torques, log) -> dict:
     rules = dwell_rules()
     t = time.perf_counter()
     r = hevjax.dp_solve_cycles_dwell(params, cycles, rules, n_soc=n_soc, n_torques=n_torques,
-                                     progress=lambda i: log(f"  dwell DP: cycle {i + 1}/{len(cycles)}"))
+                                     progress=lambda done, total: log(f"  dwell DP: {done}/{total} cycles"))
     dwell_s = time.perf_counter() - t
     t = time.perf_counter()
     free = hevjax.dp_solve_cycles(params, cycles, n_torques=n_torques)

@@ -304,11 +304,12 @@ def test_cli_simulate_heuristic_json(tmp_path):
 
 @pytest.mark.slow
 def test_cli_compare_default(capsys):
-    # the pure-thermal baseline leaves 46 s of random100 unmet (docs/validation.md): flagged, exit code 3
-    assert main(["compare", "--quiet"]) == 3
+    # every strategy drives random100, the pure-thermal baseline too (its launches within the
+    # trace-miss tolerance: docs/validation.md): exit 0, no strategy flagged
+    assert main(["compare", "--quiet"]) == 0
     captured = capsys.readouterr()
-    assert "heuristic" in captured.out and "sdp" in captured.out and "thermal !" in captured.out
-    assert "thermal is infeasible on 36 of 100 cycle(s)" in captured.err
+    assert "heuristic" in captured.out and "sdp" in captured.out and "thermal " in captured.out
+    assert " !" not in captured.out and "infeasible" not in captured.err
 
 
 def test_strategy_summary_is_typed_and_its_json_is_the_flat_record(params, some_cycles):

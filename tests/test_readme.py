@@ -33,7 +33,8 @@ def _params():
     out = []
     for command in readme_commands():
         quick = command.startswith(QUICK)
-        mark = () if quick else pytest.mark.study if "--regret" in command else pytest.mark.slow
+        # the study: in the study set (the slow set runs it in process: tests/test_reproduce.py)
+        mark = () if quick else pytest.mark.study if command.startswith("hevjax reproduce") else pytest.mark.slow
         out.append(pytest.param(command, id=command[:70], marks=mark))
     return out
 
