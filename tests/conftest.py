@@ -28,7 +28,7 @@ SHORT_TRIO = "nedc,udds,wltc_class3b"  # the standard 3-cycle set
 # One persistent compilation cache for the whole run, shared by the xdist workers and by the CLI
 # runs and subprocesses the tests start (each worker's cache folder links its ``xla/`` to it).
 # Compiled programs stay in memory until the process's memory mappings near the kernel's limit.
-SESSION_CACHE_ENV = "HEVJAX_TEST_SESSION_CACHE"
+SESSION_CACHE_ENV = "HEVJAX_TEST_RUN_CACHE"
 MAPPINGS_RELEASE_AT = 40_000  # of vm.max_map_count (65 530 by default): release the compiled programs
 _compiles = collections.Counter()  # this process: "traces", "backend" (compilations, from the cache or not), "hits"
 _compiles_lock = threading.Lock()
