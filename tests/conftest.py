@@ -28,7 +28,7 @@ SHORT_TRIO = "nedc,udds,wltc_class3b"  # the standard 3-cycle set
 # One persistent compilation cache for the whole run, shared by the xdist workers and by the CLI
 # runs and subprocesses the tests start (each worker's cache folder links its ``xla/`` to it).
 # Compiled programs stay in memory until the process's memory mappings near the kernel's limit.
-SESSION_CACHE_ENV = "HEVJAX_TEST_RUN_CACHE"
+RUN_CACHE_ENV = "HEVJAX_TEST_RUN_CACHE"
 MAPPINGS_RELEASE_AT = 40_000  # of vm.max_map_count (65 530 by default): release the compiled programs
 _compiles = collections.Counter()  # this process: "traces", "backend" (compilations, from the cache or not), "hits"
 _compiles_lock = threading.Lock()
@@ -37,8 +37,9 @@ _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "traces", "/jax/core/compil
            "/jax/compilation_cache/cache_hits": "hits"}
 
 
-_EAGER = ("stage", "jit(stage)")  # jax's own lifting of a Python value to an array (jnp.array(0)): compiled at every call in
-# jax 0.10, not a program of hevjax; counted apart
+# jax's own lifting of a Python value to an array (jnp.array(0)): compiled at every call in jax 0.10,
+# not a program of hevjax; counted apart
+_EAGER = ("stage", "jit(stage)")
 
 
 def _on_event(event, *_, fun_name=None, **__):
@@ -57,7 +58,7 @@ def compile_counts() -> dict:
 
 
 def record_figure(name: str, text: str) -> None:
-    """A figure printed with the run's closing lines (summed over no workers: the last one wins)."""
+    """A figure printed with the run's closing lines (not summed over the workers: the last one wins)."""
     _figures[name] = text
 
 
@@ -70,20 +71,20 @@ def pytest_configure(config):
 
     jax.monitoring.register_event_listener(_on_event)
     jax.monitoring.register_event_duration_secs_listener(_on_event)
-    if not _is_worker(config) and not os.environ.get(SESSION_CACHE_ENV):
+    if not _is_worker(config) and not os.environ.get(RUN_CACHE_ENV):
         config._hevjax_session_cache = tempfile.mkdtemp(prefix="hevjax-test-xla-")
-        os.environ[SESSION_CACHE_ENV] = config._hevjax_session_cache  # the workers inherit it
+        os.environ[RUN_CACHE_ENV] = config._hevjax_session_cache  # the workers inherit it
 
 
 def pytest_unconfigure(config):
     folder = getattr(config, "_hevjax_session_cache", None)
     if folder:
-        os.environ.pop(SESSION_CACHE_ENV, None)
+        os.environ.pop(RUN_CACHE_ENV, None)
         shutil.rmtree(folder, ignore_errors=True)
 
 
 def session_compilation_cache() -> str:
-    return os.environ[SESSION_CACHE_ENV]
+    return os.environ[RUN_CACHE_ENV]
 
 
 @pytest.fixture(autouse=True, scope="session")

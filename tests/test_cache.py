@@ -12,13 +12,12 @@ import pytest
 import hevjax
 from hevjax import _cache
 from hevjax._cli import main
-from conftest import restore_session_compilation_cache, session_compilation_cache
+from conftest import restore_session_compilation_cache
 
 
 @pytest.fixture
 def restore_session_cache(tmp_path_factory):
-    """The session's compilation cache folder; it is on again after the test."""
-    yield session_compilation_cache()
+    yield
     restore_session_compilation_cache()
 
 

@@ -540,11 +540,12 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
         token = next(_PROGRESS_TOKENS) if report else 0
         if report:
             _PROGRESS[token] = progress
+        token_arg = jnp.asarray(token, jnp.int32)
         try:
             sols = []
             for i, (a, b) in enumerate(zip(a_arr, b_arr)):
                 sols.append(jax.block_until_ready(_solve_one(mdp, jnp.asarray(a, dtype), jnp.asarray(b, dtype), pi0,
-                                                             jnp.asarray(token, jnp.int32), report=report, **statics)))
+                                                             token_arg, report=report, **statics)))
                 pi0 = sols[-1].policy  # warm start: neighbouring weights have close policies
                 if progress is not None and batch:
                     progress(i + 1, a_arr.size)
