@@ -484,6 +484,27 @@ _build_sdp = jax.jit(build_sdp, static_argnames="n_torques")
 _initial_policy = jax.jit(lambda m: m.initial_policy())
 
 
+def _solve_sequentially(mdp, a_arr, b_arr, pi0, dtype, statics, progress, batch):
+    """One compiled solve per weight pair, each warm-started from the previous policy. A single
+    solve reports its iterations to ``progress`` through a traced token; a batch reports per map."""
+    report = progress is not None and not batch
+    token = next(_PROGRESS_TOKENS) if report else 0
+    if report:
+        _PROGRESS[token] = progress
+    token_arg = jnp.asarray(token, jnp.int32)
+    try:
+        sols = []
+        for i, (a, b) in enumerate(zip(a_arr, b_arr)):
+            sols.append(jax.block_until_ready(_solve_one(mdp, jnp.asarray(a, dtype), jnp.asarray(b, dtype), pi0,
+                                                         token_arg, report=report, **statics)))
+            pi0 = sols[-1].policy  # warm start: neighbouring weights have close policies
+            if progress is not None and batch:
+                progress(i + 1, a_arr.size)
+    finally:
+        _PROGRESS.pop(token, None)
+    return sols
+
+
 def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = None, *, alpha=10.0, beta=5e-4,
               n_torques: int = 21, max_iterations: int = 40, tolerance: float = 1e-6, batch_mode: str = "sequential",
               progress=None, memory_limit_gb: float | None = None, evaluation: str = SDP_EVALUATION):
@@ -536,21 +557,7 @@ def sdp_solve(params, model: DriverModel | None = None, grid: SDPGrid | None = N
     pi0 = _initial_policy(mdp)
     statics = dict(evaluation=evaluation, max_iterations=int(max_iterations), tolerance=float(tolerance))
     if a_arr.size == 1 or batch_mode == "sequential":
-        report = progress is not None and not batch
-        token = next(_PROGRESS_TOKENS) if report else 0
-        if report:
-            _PROGRESS[token] = progress
-        token_arg = jnp.asarray(token, jnp.int32)
-        try:
-            sols = []
-            for i, (a, b) in enumerate(zip(a_arr, b_arr)):
-                sols.append(jax.block_until_ready(_solve_one(mdp, jnp.asarray(a, dtype), jnp.asarray(b, dtype), pi0,
-                                                             token_arg, report=report, **statics)))
-                pi0 = sols[-1].policy  # warm start: neighbouring weights have close policies
-                if progress is not None and batch:
-                    progress(i + 1, a_arr.size)
-        finally:
-            _PROGRESS.pop(token, None)
+        sols = _solve_sequentially(mdp, a_arr, b_arr, pi0, dtype, statics, progress, batch)
     elif batch_mode == "vmap":
         stacked = _solve_batch(mdp, jnp.asarray(a_arr, dtype), jnp.asarray(b_arr, dtype), pi0,
                                jnp.asarray(0, jnp.int32), evaluation, int(max_iterations), float(tolerance), False)
