@@ -1,9 +1,20 @@
-import jax
+import os
+
+# The suite's programs run for milliseconds and compile for seconds: XLA compiles them with less
+# optimisation (LLVM -O0, its expensive passes off), about 40 % less compile time. The results are
+# those of the default build: XLA:CPU keeps IEEE semantics at every level (no fast math).
+# HEVJAX_TEST_XLA_OPTIMISE=1 compiles as a user's process does.
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+                  "--xla_backend_extra_options=-fast-isel=false")
+if os.environ.get("HEVJAX_TEST_XLA_OPTIMISE", "0").strip().lower() in ("", "0", "false", "no", "off"):
+    if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
 import collections  # noqa: E402
-import os  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import threading  # noqa: E402

@@ -90,8 +90,18 @@ def test_without_a_dwell_the_dwell_dp_is_the_unconstrained_dp(params, nedc_part)
     a = hevjax.dp_solve_cycles_dwell(params, [nedc_part], rules, n_soc=21, n_torques=5)
     b = hevjax.dp_solve_cycles(params, [nedc_part], n_soc=21, n_torques=5)
     assert float(a.fuel[0]) == pytest.approx(float(b.fuel[0]), rel=1e-12)
-    # the same controls but at ties (equal cost, another candidate index)
-    assert np.mean(a.choice[0] == b.choice[0]) > 0.99
+    # the same controls but at ties: replayed, both choice sequences burn the same fuel and leave the
+    # same SOC at every step (where they differ, the engine is on or off at no fuel, in overrun)
+    batch = hevjax.batch_cycles([nedc_part])
+    steps = []
+    for sol in (a, b):
+        choice = jnp.asarray(sol.choice)[:1]
+        ctrl = hevjax.Replay(choice=choice, n_torques=5)
+        ctrl = jax.tree_util.tree_map(lambda x, c=choice: x if x is c else jnp.broadcast_to(x, (1,) + jnp.shape(x)), ctrl)
+        steps.append(hevjax.simulate_per_cycle(params, ctrl, batch, trajectory=True).trajectory)
+    np.testing.assert_allclose(steps[0].fuel, steps[1].fuel, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(steps[0].soc, steps[1].soc, rtol=0, atol=1e-15)
+    assert np.all(np.asarray(steps[0].status) == 0) and np.all(np.asarray(steps[1].status) == 0)
 
 
 @pytest.mark.slow

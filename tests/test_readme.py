@@ -1,6 +1,6 @@
 """The README as a user meets it: its library example runs from any folder, and every command it
-shows exits 0 on the shipped data (the quick ones here, the long ones in the slow set, the hour-long
-study with its regret tables in the study set)."""
+shows exits 0 on the shipped data (the quick ones here, the long ones in the slow set, those of 5
+minutes or more, the study among them, in the study set)."""
 
 import os
 import pathlib
@@ -15,6 +15,9 @@ README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
 
 # the commands that finish in seconds (no off-line solve, one short cycle): the default test run
 QUICK = ("hevjax --version", "hevjax cycles list", "hevjax simulate --strategy thermal --cycles wltc_class3b")
+# the commands of 5 minutes or more on 2 cores (the study; the gradient calibrations on random100, 5
+# and 9 minutes at the tests' optimisation level): the study set
+STUDY = ("hevjax reproduce", "hevjax calibrate heuristic", "hevjax calibrate ecms --method gradient")
 
 
 def readme_commands() -> list[str]:
@@ -33,8 +36,7 @@ def _params():
     out = []
     for command in readme_commands():
         quick = command.startswith(QUICK)
-        # the study: in the study set (the slow set runs it in process: tests/test_reproduce.py)
-        mark = () if quick else pytest.mark.study if command.startswith("hevjax reproduce") else pytest.mark.slow
+        mark = () if quick else pytest.mark.study if command.startswith(STUDY) else pytest.mark.slow
         out.append(pytest.param(command, id=command[:70], marks=mark))
     return out
 

@@ -1,5 +1,5 @@
-"""`hevjax reproduce` end to end (slow set: the study, about 20 minutes on 2 cores; study set: with
-the regret tables, about an hour)."""
+"""`hevjax reproduce` end to end, in the study set: the study (about 14 minutes on 2 cores at the
+tests' optimisation level) and with the regret tables (about an hour)."""
 
 import json
 import os
@@ -11,7 +11,7 @@ FIGURES = ("3_3", "3_8", "3_9", "3_13", "3_14", "3_16", "3_18", "3_20", "4_3", "
            "4_14", "4_15", "4_17", "4_18", "4_19", "4_20")
 
 
-@pytest.mark.slow
+@pytest.mark.study
 def test_reproduce_writes_every_table_and_figure(tmp_path):
     from hevjax._cli import main
 

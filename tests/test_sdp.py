@@ -378,7 +378,7 @@ def test_cli_calibrate_sdp(tmp_path, capsys):
     out = tmp_path / "cal.json"
     assert main(["calibrate", "sdp", "--alpha", "10", "--beta", "0,1e-3", "--cycles", "nedc,udds",
                  "--strategy-config", str(cfg), "--json", str(out)]) == 0
-    assert "map 2/2 done" in capsys.readouterr().err
+    assert "1 x 2 maps" in capsys.readouterr().err  # the phase line (the maps' progress is a bar on a terminal)
     settings = json.loads(out.read_text())["settings"]
     assert [(r["alpha"], r["beta_kg_per_event"]) for r in settings] == [(10.0, 0.0), (10.0, 1e-3)]
     for r in settings:

@@ -279,7 +279,7 @@ def _spinner():
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-@pytest.mark.slow
+@pytest.mark.study  # 3.5 min: two spinning processes take the cores of the whole run
 def test_sharded_runs_equal_one_device_with_two_busy_processes_beside_them():
     spinners = [_spinner(), _spinner()]
     try:
