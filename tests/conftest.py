@@ -5,7 +5,7 @@ import os
 # those of the default build: XLA:CPU keeps IEEE semantics at every level (no fast math).
 # HEVJAX_TEST_XLA_OPTIMISE=1 compiles as a user's process does.
 TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
-                  "--xla_backend_extra_options=-fast-isel=false")
+                  "--xla_cpu_use_fusion_emitters=false --xla_backend_extra_options=-fast-isel=false")
 if os.environ.get("HEVJAX_TEST_XLA_OPTIMISE", "0").strip().lower() in ("", "0", "false", "no", "off"):
     if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
