@@ -1,9 +1,9 @@
 import os
 
-# The suite's programs run for milliseconds and compile for seconds: XLA compiles them with less
-# optimisation (LLVM -O0, its expensive passes off), about 40 % less compile time. The results are
-# those of the default build: XLA:CPU keeps IEEE semantics at every level (no fast math).
-# HEVJAX_TEST_XLA_OPTIMISE=1 compiles as a user's process does.
+# The suite's programs run for milliseconds and compile for seconds: XLA compiles them with LLVM's
+# optimisation off and its older fusion emitter, about half the compile time. -fast-isel=false keeps
+# the default build's fused multiply-adds (without it, results move by ULPs and three tests fail:
+# docs/performance.md, "Test suite"). HEVJAX_TEST_XLA_OPTIMISE=1 compiles as a user's process does.
 TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
                   "--xla_cpu_use_fusion_emitters=false --xla_backend_extra_options=-fast-isel=false")
 if os.environ.get("HEVJAX_TEST_XLA_OPTIMISE", "0").strip().lower() in ("", "0", "false", "no", "off"):
